@@ -50,8 +50,9 @@ def test_table_has_a_row_per_detector_with_consistent_counts(table):
 
 def test_table_is_deterministic(table):
     again = detector_table(regimes=("sessions",), shares=(0.32,), small=True, policy="linear")
+    timing = ["seconds", "derive_seconds"]
     np.testing.assert_array_equal(
-        again.drop(columns="seconds").to_numpy(), table.drop(columns="seconds").to_numpy()
+        again.drop(columns=timing).to_numpy(), table.drop(columns=timing).to_numpy()
     )
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import pearsonr, spearmanr
 from sklearn.metrics import average_precision_score, roc_auc_score
+from torch import nn
 
 from demoscrub.benchmark.generator import NaoBenchmark, generate_benchmark
 from demoscrub.data.demoset import DemoSet
@@ -34,9 +35,9 @@ from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
 ALPHA = 0.10
-STUDY_DETECTORS = ("paper", "residual", "refit-residual")
+STUDY_DETECTORS = tuple(DETECTORS)
 #: Gradient tolerance of the leave-one-out retrainings: one demonstration of thousands changes
-#: the reference loss by about 1e-6, so the minimum must be found far below that.
+#: the reference loss by 1e-6 to 1e-4, so the minimum must be found far more precisely.
 LOO_GRAD_TOL = 1e-10
 
 
@@ -69,7 +70,7 @@ def pcr_on(policy: TrainedPolicy, demos: DemoSet) -> float:
     return pcr(policy.predict(demos.states), demos.actions)
 
 
-def reference_loss(module, reference: DemoSet) -> float:
+def reference_loss(module: nn.Module, reference: DemoSet) -> float:
     """L_ref (eq. 3) of a policy module."""
     return float(demonstration_losses(module, reference.states, reference.actions).mean())
 
@@ -87,7 +88,9 @@ def share_rows(
     """The study's rows for one training set: one per detector."""
     train, misleading = training_set(bench, share)
     test = bench.test
+    start = time.perf_counter()
     base, _ = fit_policy(train, policy, seed=seed)
+    derive_seconds = time.perf_counter() - start
     bar.advance()
     # Without misleading demonstrations the oracle removes nothing: it is the base policy.
     oracle = base
@@ -119,6 +122,7 @@ def share_rows(
             "misleading_removed": int(misleading[handling.removed].sum()),
             "pcr_after": pcr_on(after, test),
             "seconds": seconds,
+            "derive_seconds": derive_seconds,
         })
         bar.advance()
     return rows
@@ -144,7 +148,8 @@ def detector_table(
     demonstrations), r (eq. 12 on the detector's scores), n_removed and misleading_removed (by
     Algorithm 1 at ``alpha``), n_misleading, pcr_before (test PCR of the policy derived on the
     training set), pcr_after (derived on what Algorithm 1 keeps), pcr_oracle (derived without the
-    misleading demonstrations), seconds (the detector's own time, without the base derivation).
+    misleading demonstrations), seconds (the detector's own time) and derive_seconds (the base
+    derivation's, which every detector needs first).
     """
     unknown = [name for name in detectors if name not in DETECTORS]
     if unknown:
@@ -162,6 +167,7 @@ def detector_table(
     columns = [
         "detector", "regime", "share", "auroc", "average_precision", "r", "n_removed",
         "misleading_removed", "n_misleading", "pcr_before", "pcr_after", "pcr_oracle", "seconds",
+        "derive_seconds",
     ]
     return pd.DataFrame(rows)[columns]
 

@@ -1,10 +1,11 @@
 """Detectors by name.
 
 ``paper``: the seed paper's influence on the mean reference loss (eq. 11).
-``residual``: L_ref - L(z_n), the policy's fit to each demonstration against its fit to the
-teacher's reference set (:mod:`demoscrub.detectors.residual`).
-``refit-residual``: the same at a policy re-fitted without the first pass's negatives
-(:mod:`demoscrub.detectors.refit`).
+``residual``: tau - L(z_n), the policy's loss on each demonstration against the chi-square
+outlier tolerance tau (:mod:`demoscrub.detectors.residual`).
+``refit-residual`` (the default): the same at a policy re-fitted without the first pass's
+negatives and with the reference set (:mod:`demoscrub.detectors.refit`). docs/detectors.md
+compares them.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ DETECTORS: dict[str, Detector] = {
     "residual": residual,
     "refit-residual": refit_residual,
 }
-DEFAULT_DETECTOR = "paper"
+DEFAULT_DETECTOR = "refit-residual"
 
 
 def detect(
