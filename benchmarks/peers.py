@@ -259,7 +259,11 @@ def main() -> None:
     parser.add_argument("--sizes", default="7200,100000")
     parser.add_argument("--policies", default="convnet,mlp")
     parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--timeout", type=float, default=240)
+    parser.add_argument("--timeout", type=float, default=600,
+                        help="the longest any method may run (seconds)")
+    parser.add_argument("--ratio-limit", type=float, default=20,
+                        help="stop a peer after this many times demoscrub's time (at least 60 s):"
+                        " past it, its ratio is only bounded")
     parser.add_argument("--max-iter", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--memory-gb", type=float, default=12)
@@ -287,9 +291,14 @@ def main() -> None:
                         print(f"{method:20} skipped: a dense {info['params']}^2 Hessian",
                               flush=True)
                         continue
-                    row = measure(method, folder, args.timeout, args.threads, args.memory_gb)
+                    timeout = args.timeout
+                    if ours:
+                        timeout = min(timeout, max(60.0, args.ratio_limit * ours))
+                    row = measure(method, folder, timeout, args.threads, args.memory_gb)
                     if "error" in row:
-                        print(f"{method:20} {row['error']}", flush=True)
+                        timed_out = ours and "timeout" in row["error"]
+                        bound = f" (> {timeout / ours:.0f}x)" if timed_out else ""
+                        print(f"{method:20} {row['error']}{bound}", flush=True)
                         continue
                     ours = row["seconds"] if method == "demoscrub" else ours
                     fit = agreement(np.load(folder / f"{method}.npy"), exact)

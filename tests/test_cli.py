@@ -43,6 +43,8 @@ def test_influence_writes_one_row_per_demonstration(files):
         d / "ref.csv",
         "--policy",
         "linear",
+        "--detector",
+        "paper",
         "--out",
         d / "inf.csv",
         "-q",
@@ -56,6 +58,31 @@ def test_influence_writes_one_row_per_demonstration(files):
     assert summary["n_negative"] == int(frame["negative"].sum())
     assert (frame["negative"] == (frame["influence"] < 0)).all()
     assert summary["diagnostics"]["solver"] == "direct"
+
+
+def test_default_detector_ranks_the_misleading_first(files):
+    d, bad = files
+    result = run("influence", d / "train.csv", d / "ref.csv", "--policy", "mlp",
+                 "--out", d / "scores.csv", "-q", "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.output)["detector"] == "cv-residual"
+    # 20 misleading of 200, an MLP that can memorise them: the paper's influence ranks 12 of them
+    # among the 20 worst, the in-sample refit-residual 10.
+    worst = pd.read_csv(d / "scores.csv").nsmallest(len(bad), "influence")["row"]
+    assert np.isin(worst, bad).mean() >= 0.85
+
+
+def test_influence_options_are_refused_with_a_detector_that_ignores_them(files):
+    d, _ = files
+    result = run("influence", d / "train.csv", d / "ref.csv", "--policy", "linear",
+                 "--detector", "residual", "--solver", "cg", "--damping", "0.1",
+                 "--out", d / "o.csv", "-q")
+    assert result.exit_code == 2
+    assert result.output.strip().splitlines() == [
+        "demoscrub: error: --solver, --damping apply to --detector paper only; "
+        "--detector residual does not use them"
+    ]
+    assert not (d / "o.csv").exists()
 
 
 def test_clean_removes_the_misleading_and_leaves_the_input_alone(files):

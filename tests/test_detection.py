@@ -37,7 +37,7 @@ def table():
 
 
 def test_table_has_a_row_per_detector_with_consistent_counts(table):
-    assert list(table["detector"]) == ["paper", "residual", "refit-residual"]
+    assert list(table["detector"]) == ["paper", "residual", "refit-residual", "cv-residual"]
     assert (table["misleading_removed"] <= table["n_removed"]).all()
     assert (table["misleading_removed"] <= table["n_misleading"]).all()
     assert (table["n_misleading"] == round(0.32 * 720)).all()

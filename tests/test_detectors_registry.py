@@ -33,11 +33,21 @@ def test_bad_demonstrations_score_negative_and_good_ones_positive(misled, name):
 
 
 @pytest.mark.parametrize("name", [n for n in DETECTORS if n != "paper"])
-def test_new_detectors_accept_a_seed_and_ignore_it(misled, name):
+def test_new_detectors_are_deterministic_and_ignore_influence_options(misled, name):
     policy, train, ref, _ = misled
-    one = detect(name, policy, train, ref, seed=0, damping=1e-3).influence
-    two = detect(name, policy, train, ref, seed=7).influence
+    one = detect(name, policy, train, ref, seed=3, damping=1e-3).influence
+    two = detect(name, policy, train, ref, seed=3).influence
     np.testing.assert_array_equal(one, two)
+
+
+def test_only_the_cross_validation_depends_on_the_seed(misled):
+    """The seed deals the folds; the other detectors make no random choice (the paper's takes
+    no seed)."""
+    policy, train, ref, _ = misled
+    for name in [n for n in DETECTORS if n != "paper"]:
+        one = detect(name, policy, train, ref, seed=0).influence
+        two = detect(name, policy, train, ref, seed=7).influence
+        assert np.array_equal(one, two) == (name != "cv-residual"), name
 
 
 def test_paper_r_is_one_half_at_an_unregularised_minimum(misled):

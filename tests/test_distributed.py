@@ -114,7 +114,8 @@ def test_torchrun_cli_writes_the_single_process_csv(problem, tmp_path):
     write_demoset(ref, tmp_path / "ref.csv")
     save_policy(policy, tmp_path / "policy.pt")
     common = [str(tmp_path / "train.csv"), str(tmp_path / "ref.csv"), "--policy",
-              str(tmp_path / "policy.pt"), "--solver", "direct", "--quiet"]
+              str(tmp_path / "policy.pt"), "--detector", "paper", "--solver", "direct",
+              "--quiet"]
     one = CliRunner().invoke(influence, [*common, "--out", str(tmp_path / "one.csv")])
     assert one.exit_code == 0, one.output
     ctx = mp.get_context("fork")

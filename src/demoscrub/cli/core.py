@@ -17,7 +17,7 @@ from demoscrub.errors import DemoscrubError
 from demoscrub.influence import distributed
 from demoscrub.influence.curvature import CURVATURES
 from demoscrub.influence.functional import FlatPolicy
-from demoscrub.influence.solvers import SOLVERS
+from demoscrub.influence.scores import ALL_SOLVERS
 from demoscrub.metrics import DEFAULT_PCR_THRESHOLD, euclidean_errors, mse, pcr
 from demoscrub.policies.io import TrainedPolicy, load_policy, save_policy
 from demoscrub.policies.limiting_filter import read_limiting_filter
@@ -97,10 +97,11 @@ def influence_options(f):
     )(f)
     f = click.option(
         "--solver",
-        type=click.Choice(("auto", *SOLVERS)),
+        type=click.Choice(("auto", *ALL_SOLVERS)),
         default="auto",
         show_default=True,
-        help="Inverse-curvature solver; auto = direct up to 500 parameters, else cg.",
+        help="Inverse-curvature solver; auto = direct up to 500 parameters, else cg; ekfac = "
+        "eigenvalue-corrected Kronecker factors of the Linear layers (approximate, fastest).",
     )(f)
     f = click.option(
         "--curvature",
@@ -110,6 +111,25 @@ def influence_options(f):
         help="H of eq. 10: the exact Hessian or the Gauss-Newton matrix.",
     )(f)
     return f
+
+
+INFLUENCE_OPTIONS = ("curvature", "solver", "damping")
+
+
+def check_detector_options(detector: str) -> None:
+    """Refuse influence-only options given explicitly with a detector that ignores them."""
+    if detector == "paper":
+        return
+    ctx = click.get_current_context()
+    given = [
+        name for name in INFLUENCE_OPTIONS
+        if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+    ]
+    if given:
+        flags = ", ".join(f"--{name}" for name in given)
+        raise DemoscrubError(
+            f"{flags} apply to --detector paper only; --detector {detector} does not use them"
+        )
 
 
 def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
@@ -221,7 +241,8 @@ def detector_option(f):
     "--out",
     required=True,
     type=click.Path(dir_okay=False),
-    help="CSV of influences: row, id, episode, influence, negative.",
+    help="CSV of scores: row, id, episode, influence (the detector's signed score; the "
+    "influence itself with --detector paper), negative.",
 )
 @click.option(
     "--episodes-csv",
@@ -277,6 +298,7 @@ def influence(
     """
     from demoscrub.detectors import detect
 
+    check_detector_options(detector)
     if detector != "paper" and (device != "cpu" or distributed.launched_by_torchrun()):
         raise DemoscrubError(
             f"--detector {detector} runs in one process on the CPU; --device and torchrun "
@@ -489,6 +511,7 @@ def clean(
     """Remove the bad demonstrations of TRAIN, judged on the reference set REF; write the rest."""
     from demoscrub.pipeline import clean as run_clean
 
+    check_detector_options(detector)
     if strategy == "top-k" and k is None:
         raise DemoscrubError("--strategy top-k needs --k")
     if out is None and not in_place and out_dataset is None:

@@ -23,11 +23,12 @@ import copy
 import time
 
 import numpy as np
+from torch import nn
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.residual import residual_scores
 from demoscrub.influence.scores import InfluenceResult
-from demoscrub.policies.derivation import derive_policy
+from demoscrub.policies.derivation import DerivationReport, derive_policy
 from demoscrub.policies.io import TrainedPolicy
 
 #: A trimmed fit must keep a majority of the set: beyond half, the "outliers" could be the data
@@ -60,6 +61,65 @@ def policy_l2(policy: TrainedPolicy) -> float:
     return float(l2)
 
 
+def trimmed_refit(
+    module: nn.Module,
+    train: DemoSet,
+    reference: DemoSet,
+    kept: np.ndarray,
+    *,
+    l2: float,
+    max_iter: int = REFIT_MAX_ITER,
+    quiet: bool = True,
+) -> tuple[nn.Module, DerivationReport]:
+    """A copy of ``module`` re-derived, warm-started, on the ``kept`` training demonstrations and
+    the reference set (same ridge penalty, normalisation kept)."""
+    module = copy.deepcopy(module)
+    report = derive_policy(
+        module,
+        np.vstack([train.states[kept], reference.states]),
+        np.vstack([train.actions[kept], reference.actions]),
+        l2=l2,
+        max_iter=max_iter,
+        fit_normalisation=False,
+        polish=False,
+        quiet=quiet,
+    )
+    return module, report
+
+
+def refit_rounds(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    *,
+    rounds: int = 1,
+    max_iter: int = REFIT_MAX_ITER,
+    batch_size: int = 8192,
+    quiet: bool = True,
+) -> tuple[nn.Module, np.ndarray, np.ndarray, float, list[dict]]:
+    """The re-fit and re-score loop: (re-fitted module, the rows its last fit kept, scores,
+    tolerance, one record per round)."""
+    if rounds < 1:
+        raise ValueError(f"rounds must be at least 1, got {rounds}")
+    l2 = policy_l2(policy)
+    module = policy.module
+    scores, tolerance = residual_scores(module, train, batch_size=batch_size)
+    history = []
+    for _ in range(rounds):
+        kept = trimmed_rows(scores)
+        module, report = trimmed_refit(
+            module, train, reference, kept, l2=l2, max_iter=max_iter, quiet=quiet
+        )
+        scores, tolerance = residual_scores(module, train, kept, batch_size)
+        history.append({
+            "n_trimmed": int((~kept).sum()),
+            "tolerance": tolerance,
+            "refit_grad_norm": report.grad_norm,
+            "refit_iterations": report.iterations,
+        })
+    return module, kept, scores, tolerance, history
+
+
 def refit_residual(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -75,33 +135,12 @@ def refit_residual(
     training demonstrations the previous scores keep (warm start from theta_hat, the same ridge
     penalty and normalisation). ``policy`` is not modified. Options of the influence detectors
     are accepted and ignored."""
-    if rounds < 1:
-        raise ValueError(f"rounds must be at least 1, got {rounds}")
     train.check_compatible(reference)
     start = time.perf_counter()
-    l2 = policy_l2(policy)
-    module = policy.module
-    scores, tolerance = residual_scores(module, train, batch_size=batch_size)
-    history = []
-    for _ in range(rounds):
-        kept = trimmed_rows(scores)
-        module = copy.deepcopy(module)
-        report = derive_policy(
-            module,
-            np.vstack([train.states[kept], reference.states]),
-            np.vstack([train.actions[kept], reference.actions]),
-            l2=l2,
-            max_iter=max_iter,
-            fit_normalisation=False,
-            quiet=quiet,
-        )
-        scores, tolerance = residual_scores(module, train, kept, batch_size)
-        history.append({
-            "n_trimmed": int((~kept).sum()),
-            "tolerance": tolerance,
-            "refit_grad_norm": report.grad_norm,
-            "refit_iterations": report.iterations,
-        })
+    _, _, scores, tolerance, history = refit_rounds(
+        policy, train, reference, rounds=rounds, max_iter=max_iter, batch_size=batch_size,
+        quiet=quiet,
+    )
     diagnostics = {
         "tolerance": tolerance,
         "n_negative": int((scores < 0).sum()),

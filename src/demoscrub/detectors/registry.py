@@ -3,9 +3,11 @@
 ``paper``: the seed paper's influence on the mean reference loss (eq. 11).
 ``residual``: tau - L(z_n), the policy's loss on each demonstration against the chi-square
 outlier tolerance tau (:mod:`demoscrub.detectors.residual`).
-``refit-residual`` (the default): the same at a policy re-fitted without the first pass's
-negatives and with the reference set (:mod:`demoscrub.detectors.refit`). docs/detectors.md
-compares them.
+``refit-residual``: the same at a policy re-fitted without the first pass's negatives and with
+the reference set (:mod:`demoscrub.detectors.refit`).
+``cv-residual`` (the default): held-out losses, each fold of episodes predicted by a policy
+re-fitted without it and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
+docs/detectors.md compares them.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.crossval import cv_residual
 from demoscrub.detectors.refit import refit_residual
 from demoscrub.detectors.residual import residual
 from demoscrub.errors import DemoscrubError
@@ -33,8 +36,9 @@ DETECTORS: dict[str, Detector] = {
     "paper": paper,
     "residual": residual,
     "refit-residual": refit_residual,
+    "cv-residual": cv_residual,
 }
-DEFAULT_DETECTOR = "refit-residual"
+DEFAULT_DETECTOR = "cv-residual"
 
 
 def detect(

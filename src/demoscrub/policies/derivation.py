@@ -52,6 +52,7 @@ def derive_policy(
     max_iter: int = 3000,
     grad_tol: float = 1e-7,
     fit_normalisation: bool = True,
+    polish: bool = True,
     quiet: bool = True,
 ) -> DerivationReport:
     """Train ``policy`` (a demoscrub :class:`Policy` or any module mapping a float64 state batch to
@@ -60,7 +61,9 @@ def derive_policy(
     ``grad_tol`` is on the gradient norm of the objective. The policy's parameters at call time are
     the starting point (``make_policy(..., seed=...)`` makes them reproducible); with
     ``fit_normalisation=False`` the standardisation buffers are kept (as leave-one-out refits need).
-    ``converged`` means a gradient norm of at most ``CONVERGED_GRAD_NORM``.
+    ``converged`` means a gradient norm of at most ``CONVERGED_GRAD_NORM``. ``polish=False`` skips
+    the Newton steps after L-BFGS: a good fit without the precise stationary point that influence
+    functions need.
     """
     start = time.perf_counter()
     s, a = as_tensor(states), as_tensor(actions)
@@ -72,7 +75,8 @@ def derive_policy(
         iterations = 1
     else:
         iterations = _lbfgs(flat, s, a, max_iter, grad_tol, quiet)
-        iterations += _newton_polish(flat, s, a, grad_tol, quiet)
+        if polish:
+            iterations += _newton_polish(flat, s, a, grad_tol, quiet)
     theta = flat.theta().requires_grad_(True)
     objective = flat.objective(theta, s, a)
     (grad,) = torch.autograd.grad(objective, theta)
