@@ -13,8 +13,11 @@ $(BIN)/python:
 	$(BIN)/pip install --quiet --upgrade pip
 
 # torch first, pinned: a bare `torch` requirement could otherwise pull a multi-GB CUDA build.
+# Elsewhere, `make test TORCH_INDEX=https://download.pytorch.org/whl/cpu` takes PyTorch's CPU wheel.
+TORCH_INDEX ?=
+TORCH_FROM := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX),)
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
 	$(BIN)/pip install --quiet -e '.[dev,nao,pose]'
 	touch $(STAMP)
 
@@ -43,6 +46,6 @@ clean-venv:
 PEERS := .venv-peers
 bench-peers:
 	test -x $(PEERS)/bin/python || $(PYTHON) -m venv $(PEERS)
-	$(PEERS)/bin/pip install --quiet torch==2.13.0
+	$(PEERS)/bin/pip install --quiet torch==2.13.0 $(TORCH_FROM)
 	$(PEERS)/bin/pip install --quiet -e . -r benchmarks/requirements-peers.txt
 	$(PEERS)/bin/python benchmarks/peers.py

@@ -5,7 +5,9 @@
 1. Detectors x regimes x misleading shares: AUROC, average precision, r, how many demonstrations
    Algorithm 1 removes at alpha 0.10 (and how many of them are misleading), test PCR before
    handling, after it and with the misleading demonstrations removed by hand (the oracle).
-2. Per regime, why the paper's influence works or not: influence against leave-one-out
+2. With --synthetic: small generated sets where the network can fit its misleading
+   demonstrations (AUROC, average precision, precision among the lowest scores).
+3. Per regime, why the paper's influence works or not: influence against leave-one-out
    retraining on a sample, and removing all misleading demonstrations at once against the sum of
    their influences.
 """
@@ -18,7 +20,12 @@ import time
 import pandas as pd
 
 from demoscrub.atomic import atomic_path
-from demoscrub.benchmark.detection import STUDY_DETECTORS, detector_table, influence_explanation
+from demoscrub.benchmark.detection import (
+    STUDY_DETECTORS,
+    detector_table,
+    influence_explanation,
+    synthetic_table,
+)
 from demoscrub.benchmark.generator import MISLEADING_SHARES, REGIMES
 
 
@@ -45,9 +52,16 @@ def main() -> None:
     parser.add_argument("--sample-size", type=int, default=16,
                         help="leave-one-out retrainings per regime (0: skip the explanation)")
     parser.add_argument("--csv", help="also write the detector table to this CSV file")
+    parser.add_argument("--synthetic", action="store_true",
+                        help="only the small generated sets (mlp policy)")
     args = parser.parse_args()
 
     start = time.perf_counter()
+    if args.synthetic:
+        print("## Small generated sets (mlp)\n")
+        print(markdown(synthetic_table(detectors=tuple(args.detectors))))
+        print(f"\n{time.perf_counter() - start:.0f} s")
+        return
     table = detector_table(
         tuple(args.regimes), tuple(args.shares), tuple(args.detectors), small=args.small,
         seed=args.seed, policy=args.policy, quiet=False,

@@ -10,6 +10,7 @@ from demoscrub.benchmark.detection import (
     detector_table,
     influence_explanation,
     leave_one_out_sample,
+    synthetic_table,
 )
 
 
@@ -75,3 +76,13 @@ def test_linear_influence_tracks_leave_one_out_retraining():
     assert len(result["loo"]) == 10 and result["loo"]["misleading"].sum() == 5
     assert result["pearson"] >= 0.9 and result["sign_agreement"] >= 0.8
     assert result["group_actual"] < 0
+
+
+def test_synthetic_table_scores_each_detector_on_each_set():
+    table = synthetic_table(cases=((100, 0.1, 0), (150, 0.2, 1)),
+                            detectors=("residual", "cv-residual"), policy="linear")
+    assert list(table["detector"]) == ["residual", "cv-residual"] * 2
+    assert list(table["n_train"]) == [100, 100, 150, 150]
+    # A linear policy cannot fit a misleading demonstration: every residual detector finds them.
+    assert (table["auroc"] >= 0.95).all()
+    assert table["precision_at_n_misleading"].between(0, 1).all()

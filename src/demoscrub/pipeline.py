@@ -193,7 +193,9 @@ def clean(
     quiet: bool = True,
     **influence_options,
 ) -> CleanResult:
-    """Derive the policy (unless given), score every demonstration, and handle them."""
+    """Derive the policy (unless given), score every demonstration with ``detector`` (default
+    :data:`demoscrub.detectors.DEFAULT_DETECTOR`), and handle the scores. ``seed`` seeds the
+    derivation and the detector's random choices."""
     from demoscrub.detectors import DEFAULT_DETECTOR, detect
 
     train.check_compatible(reference)
@@ -203,7 +205,13 @@ def clean(
             train, policy, l2=l2, seed=seed, limiting_filter=limiting_filter, quiet=quiet
         )
     result = detect(
-        detector or DEFAULT_DETECTOR, policy, train, reference, quiet=quiet, **influence_options
+        detector or DEFAULT_DETECTOR,
+        policy,
+        train,
+        reference,
+        seed=seed,
+        quiet=quiet,
+        **influence_options,
     )
     handling, kept_rows, labels, group_scores = handle_scores(
         train,

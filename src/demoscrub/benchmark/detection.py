@@ -107,7 +107,7 @@ def share_rows(
     rows = []
     for name in detectors:
         start = time.perf_counter()
-        result = detect(name, base, train, bench.reference, quiet=True)
+        result = detect(name, base, train, bench.reference, seed=seed, quiet=True)
         seconds = time.perf_counter() - start
         handling = algorithm1(result.influence, alpha)
         after = base
@@ -170,6 +170,39 @@ def detector_table(
         "derive_seconds",
     ]
     return pd.DataFrame(rows)[columns]
+
+
+#: The small generated sets of the memorisation study: (training size, misleading share, seed).
+SYNTHETIC_CASES = ((200, 0.1, 2), (300, 0.1, 0), (300, 0.3, 0), (1000, 0.1, 1))
+
+
+def synthetic_table(
+    cases: tuple[tuple[int, float, int], ...] = SYNTHETIC_CASES,
+    detectors: tuple[str, ...] = STUDY_DETECTORS,
+    *,
+    policy: str = "mlp",
+) -> pd.DataFrame:
+    """AUROC and average precision of each detector on small generated sets
+    (:func:`demoscrub.benchmark.synthetic.synthetic_sets`, reference set a third of the training
+    set), where a network has parameters to spare and can fit its misleading demonstrations."""
+    from demoscrub.benchmark.synthetic import synthetic_sets
+
+    rows = []
+    for n, share, seed in cases:
+        train, reference, bad = synthetic_sets(
+            n_train=n, n_ref=max(n // 3, 20), bad_frac=share, seed=seed
+        )
+        misleading = np.isin(np.arange(n), bad)
+        base, _ = fit_policy(train, policy, seed=seed)
+        for name in detectors:
+            scores = detect(name, base, train, reference, seed=seed, quiet=True).influence
+            worst = np.argsort(scores, kind="stable")[: len(bad)]
+            rows.append({
+                "detector": name, "n_train": n, "share": share,
+                **detection_quality(scores, misleading),
+                "precision_at_n_misleading": float(misleading[worst].mean()),
+            })
+    return pd.DataFrame(rows)
 
 
 def retrained_reference_loss(

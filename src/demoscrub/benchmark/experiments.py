@@ -608,7 +608,7 @@ def run_regime(
     influences, diagnostics = {}, {}
     with progress(f"{regime}: influence ({detector})", len(sets)) as bar:
         for tag, ts in sets.items():
-            result = detect(detector, bases[tag], ts.demos, reference, quiet=True)
+            result = detect(detector, bases[tag], ts.demos, reference, seed=seed, quiet=True)
             influences[tag], diagnostics[tag] = result.influence, result.diagnostics
             bar.advance()
     watch.lap("influence")
@@ -717,7 +717,7 @@ def alpha_selection(
     and its test PCR is read from Table III beside the best one there.
     """
     influence_part, validation_part = split_reference(reference, seed=seed)
-    influence = detect(detector, base, train, influence_part, quiet=True).influence
+    influence = detect(detector, base, train, influence_part, seed=seed, quiet=True).influence
     total = distinct_removals(removal_sets(influence, ALPHAS))
     with progress(f"{regime}: alpha selection without the test set", total) as bar:
 

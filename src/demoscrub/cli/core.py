@@ -333,8 +333,9 @@ def influence(
         damping=damping,
         batch_size=batch_size,
         quiet=quiet,
-        # The paper's detector is deterministic (no seed); --device and torchrun are its own.
-        **({"device": device} if detector == "paper" else {"seed": seed}),
+        seed=seed,
+        # --device and torchrun are the paper's detector's own.
+        **({"device": device} if detector == "paper" else {}),
     )
     if rank != 0:
         return

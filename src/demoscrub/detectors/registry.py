@@ -25,8 +25,11 @@ from demoscrub.policies.io import TrainedPolicy
 Detector = Callable[..., InfluenceResult]
 
 
-def paper(policy: TrainedPolicy, train: DemoSet, reference: DemoSet, **options) -> InfluenceResult:
-    """The paper's detector: I_n, the influence of z_n on the mean reference loss."""
+def paper(
+    policy: TrainedPolicy, train: DemoSet, reference: DemoSet, *, seed: int = 0, **options
+) -> InfluenceResult:
+    """The paper's detector: I_n, the influence of z_n on the mean reference loss. It makes no
+    random choice; ``seed`` is accepted like every detector's."""
     from demoscrub.pipeline import compute_influence
 
     return compute_influence(policy, train, reference, **options)
