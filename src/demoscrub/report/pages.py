@@ -359,13 +359,36 @@ def comparison_sentences(results: Mapping[str, Mapping]) -> list[str]:
     return out
 
 
+def residual_r_sentence(results: Mapping[str, Mapping], detector: str) -> str:
+    """r of a residual detector: the share of the distance from the outlier tolerance that lies
+    beyond it, measured on every training set."""
+    parts = []
+    for regime, result in results.items():
+        values = ", ".join(f"{set_label(tag)} {s['r']:.2f}" for tag, s in result["sets"].items())
+        clean = result["sets"].get("00")
+        note = (f" (alpha 0.10 removes {clean['after']['n_removed']} of {clean['n_train']} "
+                "demonstrations of the clean set)") if clean else ""
+        parts.append(f"{regime}: {values}{note}")
+    return (
+        f"r with the {detector} detector: its scores are tau - L(z_n), the outlier tolerance tau "
+        "minus the demonstration's loss, so r is the share of the total distance from tau that "
+        "lies beyond it (docs/detectors.md). Correct demonstrations with Gaussian errors give r "
+        "near 0.01, so a clean set is kept nearly whole at alpha 0.10; every misleading "
+        "demonstration adds its excess loss. Measured r: " + "; ".join(parts) + "."
+    )
+
+
 def _span(shares: Sequence[float]) -> str:
     low, high = percent(min(shares)), percent(max(shares))
     return low if low == high else f"{low}-{high}"
 
 
 def balance_sentence(results: Mapping[str, Mapping]) -> str:
-    """Why r sits near 0.5 on this benchmark, with the measured balance of the influences."""
+    """What r measures with the run's detector: for the paper's influence why it sits near 0.5,
+    with the measured balance of the influences; for a residual detector its values."""
+    detector = next(iter(results.values()))["detector"]
+    if detector != "paper":
+        return residual_r_sentence(results, detector)
     balances = [s["influence_balance"] for r in results.values() for s in r["sets"].values()]
     clean = {regime: r["sets"]["00"] for regime, r in results.items() if "00" in r["sets"]}
     removed = "; ".join(f"{regime}: {s['after']['n_removed']} of {s['n_train']}"
