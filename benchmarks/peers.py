@@ -34,6 +34,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from influence_scaling import task_batch  # noqa: E402
 
 N_REF = 2292
+#: Training demonstrations per batch where a peer forms per-demonstration gradients.
+TRAIN_CHUNK = 1024
 DIRECT_MAX_PARAMS = 20_000
 METHODS = (
     "demoscrub",
@@ -104,7 +106,12 @@ def run_pydvl(kind, module, data, reg, l2, damping):
     # Averaging before the solve: the mean reference loss is one "test point" whose input is the
     # whole reference set (the policy maps [M, d] to [M, k], the loss is the mean over it).
     factors = influence.influence_factors(rs[None], ra[None])
-    return influence.influences_from_factors(factors, s, a)[0]
+    # Training demonstrations in batches, as pyDVL's sequential calculator takes a loader: all
+    # at once would hold their N x K gradients (5.9 GB for the 103k MLP).
+    chunks = [influence.influences_from_factors(factors, s[i : i + TRAIN_CHUNK],
+                                                a[i : i + TRAIN_CHUNK])[0]
+              for i in range(0, len(s), TRAIN_CHUNK)]
+    return torch.cat(chunks)
 
 
 def run_captum(kind, module, data, reg, l2, damping, folder):

@@ -106,3 +106,30 @@ def test_refinement_of_a_float32_cg_gives_the_float64_solution():
     refined = solve_refined(lambda v: m @ v, b, 0.0, inner, tol=1e-12)
     np.testing.assert_allclose(refined.x, torch.linalg.solve(m, b), rtol=1e-10)
     assert refined.residual <= 1e-12
+
+
+def test_cg_ritz_values_are_the_spectrum_ends_once_the_space_is_spanned():
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(12, 12)))
+    eigenvalues = np.linspace(-0.5, 9.0, 12)  # H indefinite; H + lambda I positive
+    h = torch.as_tensor(q @ np.diag(eigenvalues) @ q.T)
+    b = torch.as_tensor(rng.normal(size=12))
+    solution = solve_cg(lambda v: h @ v, b, damping=1.0, tol=1e-14, max_iter=12)
+    low, high = solution.ritz
+    assert low == pytest.approx(-0.5, abs=1e-8) and high == pytest.approx(9.0, rel=1e-8)
+
+
+def test_given_damping_skips_the_lanczos_pass_and_keeps_the_result(problem):
+    flat, s, a, rs, ra = problem
+    theta = flat.theta()
+    chosen = influence_scores(flat, theta, s, a, rs, ra, solver="cg", cg_tol=1e-8)
+    lam = chosen.diagnostics["damping"]
+    given = influence_scores(flat, theta, s, a, rs, ra, solver="cg", cg_tol=1e-8, damping=lam)
+    np.testing.assert_allclose(given.influence, chosen.influence, rtol=1e-6, atol=1e-12)
+    saved = (chosen.diagnostics["hessian_vector_products"]
+             - given.diagnostics["hessian_vector_products"])
+    assert saved >= 5
+    # The CG's own Ritz estimate of the largest eigenvalue replaces Lanczos's.
+    assert given.diagnostics["max_eigenvalue"] == pytest.approx(
+        chosen.diagnostics["max_eigenvalue"], rel=1e-2
+    )

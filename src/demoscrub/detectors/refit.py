@@ -57,7 +57,7 @@ def policy_l2(policy: TrainedPolicy) -> float:
     if l2 is None:
         from demoscrub.pipeline import default_l2
 
-        l2 = default_l2(policy.module.name)
+        l2 = default_l2(getattr(policy.module, "name", type(policy.module).__name__))
     return float(l2)
 
 

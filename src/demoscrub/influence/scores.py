@@ -182,7 +182,11 @@ def solve(
         lam = damping_rel * top if damping is None else damping
         return solve_direct(matrix, b, lam)
     fast = curvature if inner is None else inner
-    lam, low, top = choose_damping(fast, damping, damping_rel)
+    if damping is not None and solver == "cg":
+        # lambda is given and CG needs no spectrum: its own Ritz values report the extremes.
+        lam, low, top = damping, None, None
+    else:
+        lam, low, top = choose_damping(fast, damping, damping_rel)
     if solver == "lissa":
         solution = solve_lissa(curvature.matvec, b, lam, scale=1.05 * (top + lam))
     elif solver == KRONECKER_SOLVER:
@@ -198,22 +202,27 @@ def solve(
         solution = Solution(x, KRONECKER_SOLVER, lam, residual, iterations=0)
     else:
 
-        def cg(op: Curvature, r: torch.Tensor, tol: float) -> Solution:
+        def cg(op: Curvature, r: torch.Tensor, tol: float, true_residual: bool) -> Solution:
             scale = r.norm().clamp_min(1e-300)
             dtype = op.theta.dtype
-            step = solve_cg(op.matvec, (r / scale).to(dtype), lam, tol, cg_max_iter)
+            step = solve_cg(
+                op.matvec, (r / scale).to(dtype), lam, tol, cg_max_iter, true_residual
+            )
             step.x = step.x.to(r.dtype) * scale
             return step
 
         if inner is None:
-            solution = cg(curvature, b, cg_tol)
+            solution = cg(curvature, b, cg_tol, true_residual=True)
         else:
             # Half the outer tolerance, so one round usually suffices; but no tighter than
             # float32 arithmetic allows: tighter outer tolerances take more rounds instead.
             inner_tol = max(0.5 * cg_tol, FLOAT32_CG_TOL)
+            # The refinement measures the float64 residual: the inner solve need not.
             solution = solve_refined(
-                curvature.matvec, b, lam, lambda r: cg(inner, r, inner_tol), cg_tol
+                curvature.matvec, b, lam, lambda r: cg(inner, r, inner_tol, False), cg_tol
             )
+    if top is None and solution.ritz is not None:
+        low, top = solution.ritz[0], abs(solution.ritz[1])
     solution.max_eigenvalue = top
     if solution.min_eigenvalue is None:
         solution.min_eigenvalue = low

@@ -10,7 +10,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+from scipy.linalg import eigh_tridiagonal
 
 SOLVERS = ("direct", "cg", "lissa")
 MatVec = Callable[[torch.Tensor], torch.Tensor]
@@ -28,6 +30,9 @@ class Solution:
     min_eigenvalue: float | None = None
     max_eigenvalue: float | None = None
     n_negative: int | None = None
+    #: (smallest, largest) Ritz value of H from the CG iterations' Lanczos tridiagonal: estimates
+    #: of the spectrum's extremes that cost no extra products.
+    ritz: tuple[float, float] | None = None
 
 
 def relative_residual(matvec: MatVec, x: torch.Tensor, b: torch.Tensor, damping: float) -> float:
@@ -125,14 +130,35 @@ def solve_direct(matrix: torch.Tensor, b: torch.Tensor, damping: float) -> Solut
     )
 
 
+def cg_ritz_values(steps: list[float], ratios: list[float], damping: float) -> tuple[float, float]:
+    """(smallest, largest) eigenvalue of the Lanczos tridiagonal that CG's step sizes alpha_j and
+    residual ratios beta_j define, minus the damping: Ritz values of H itself."""
+    k = len(steps)
+    alpha = np.asarray(steps)
+    beta = np.asarray(ratios[: k - 1])
+    diagonal = 1.0 / alpha
+    diagonal[1:] += beta / alpha[:-1]
+    off = np.sqrt(beta) / alpha[:-1]
+    values = eigh_tridiagonal(diagonal, off, eigvals_only=True)
+    return float(values[0] - damping), float(values[-1] - damping)
+
+
 def solve_cg(
-    matvec: MatVec, b: torch.Tensor, damping: float, tol: float = 1e-10, max_iter: int = 1000
+    matvec: MatVec,
+    b: torch.Tensor,
+    damping: float,
+    tol: float = 1e-10,
+    max_iter: int = 1000,
+    true_residual: bool = True,
 ) -> Solution:
     """Conjugate gradient on (H + lambda I) x = b with Hessian-vector products only.
 
     Stops at relative residual ``tol``; on negative curvature along a search direction (possible for
-    an exact Hessian away from a minimum) it stops and reports it via ``min_eigenvalue``. (K-FAC as
-    a preconditioner was measured to need more products, not fewer: benchmarks/README.md.)
+    an exact Hessian away from a minimum) it stops and reports it via ``min_eigenvalue``. The
+    iterations' coefficients give Ritz estimates of H's extreme eigenvalues for free. With
+    ``true_residual=False`` the reported residual is CG's recurrence instead of one more product
+    (for inner solves whose caller measures the residual itself). (K-FAC as a preconditioner was
+    measured to need more products, not fewer: benchmarks/README.md.)
     """
     x = torch.zeros_like(b)
     r = b.clone()
@@ -140,6 +166,8 @@ def solve_cg(
     rr = r.dot(r)
     b_norm = b.norm().clamp_min(1e-300)
     negative: float | None = None
+    steps: list[float] = []
+    ratios: list[float] = []
     iterations = 0
     for iterations in range(1, max_iter + 1):  # noqa: B007
         ap = matvec(p) + damping * p
@@ -148,20 +176,27 @@ def solve_cg(
             negative = float(curvature / p.dot(p))
             break
         step = rr / curvature
+        steps.append(float(step))
         x = x + step * p
         r = r - step * ap
         rr_new = r.dot(r)
+        ratios.append(float(rr_new / rr))
         if rr_new.sqrt() / b_norm < tol:
             break
         p = r + (rr_new / rr) * p
         rr = rr_new
+    if true_residual:
+        residual = relative_residual(matvec, x, b, damping)
+    else:
+        residual = float(r.norm() / b_norm)
     return Solution(
         x=x,
         solver="cg",
         damping=damping,
-        residual=relative_residual(matvec, x, b, damping),
+        residual=residual,
         iterations=iterations,
         min_eigenvalue=negative,
+        ritz=cg_ritz_values(steps, ratios, damping) if steps else None,
     )
 
 
@@ -182,10 +217,11 @@ def solve_refined(
     x = torch.zeros_like(b)
     r = b.clone()
     b_norm = b.norm().clamp_min(1e-300)
-    iterations, negative, residual = 0, None, 1.0
+    iterations, negative, residual, ritz = 0, None, 1.0, None
     for _ in range(max_rounds):
         step = inner(r)
         iterations += step.iterations
+        ritz = ritz or step.ritz
         x = x + step.x
         r = b - (matvec(x) + damping * x)
         residual = float(r.norm() / b_norm)
@@ -201,6 +237,7 @@ def solve_refined(
         residual=residual,
         iterations=iterations,
         min_eigenvalue=negative,
+        ritz=ritz,
     )
 
 
