@@ -290,11 +290,12 @@ def influence(
     as_json,
     quiet,
 ):
-    """Influence of every demonstration of TRAIN on the loss over the reference set REF (eq. 11).
+    """Score every demonstration of TRAIN against the reference set REF (--detector; with
+    --detector paper: its influence on the loss over REF, eq. 11).
 
-    Positive = removing it would raise the reference loss (helpful); negative = bad. TRAIN and REF
-    are CSV/Parquet/NPZ tables, or a robomimic HDF5 file, LeRobot folder or Minari data set (REF
-    may then be omitted and chosen with --ref-mask or --ref-episodes).
+    Positive = helpful; negative = bad (with paper: removing it would lower the reference loss).
+    TRAIN and REF are CSV/Parquet/NPZ tables, or a robomimic HDF5 file, LeRobot folder or Minari
+    data set (REF may then be omitted and chosen with --ref-mask or --ref-episodes).
     """
     from demoscrub.detectors import detect
 

@@ -6,6 +6,7 @@ import contextlib
 import os
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -158,9 +159,23 @@ def sim_nao_command(port, host, render_dir, render_every):
     except KeyboardInterrupt:
         click.echo("simulated Nao stopped", err=True)
     finally:
+        # Closing waits for libqi's threads; on a loaded machine that was seen to take over 20 s,
+        # so the process leaves after SESSION_CLOSE_SECONDS whether or not the close returned.
+        watchdog = threading.Timer(SESSION_CLOSE_SECONDS, _leave)
+        watchdog.daemon = True
+        watchdog.start()
         session.close()
-    # libqi's worker threads can still be inside Python while the interpreter finalises, which
-    # aborts the process; nothing is left to clean up once the session is closed, so leave now.
+    _leave()
+
+
+#: The longest sim-nao waits for its qi session to close at Ctrl-C.
+SESSION_CLOSE_SECONDS = 3.0
+
+
+def _leave() -> None:
+    """Exit now. libqi's worker threads can still be inside Python while the interpreter
+    finalises, which aborts the process; nothing is left to clean up once the session is closed
+    (or given up on), so the interpreter's shutdown is skipped."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
