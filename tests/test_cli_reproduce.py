@@ -27,6 +27,17 @@ def test_quick_run_writes_the_report(quick_run):
     assert (out / "figures" / "fig3_influence_iid.png").exists()
 
 
+def test_report_explains_r_for_the_detector_it_ran(quick_run):
+    out, _ = quick_run
+    results = json.loads((out / "results.json").read_text())["regimes"]["iid"]
+    report = (out / "report.md").read_text()
+    assert results["detector"] == "cv-residual"
+    assert "r with the cv-residual detector" in report
+    assert "Why r is near 0.5" not in report  # the paper detector's explanation
+    clean_r = results["sets"]["00"]["r"]
+    assert f"Z_tr (clean) {clean_r:.2f}" in report
+
+
 def test_quick_run_prints_the_headline_as_json(quick_run):
     out, result = quick_run
     headline = json.loads(result.stdout)
