@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import signal
 import sys
 import threading
 import time
@@ -142,6 +143,10 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
               help="Seconds between checks of the posture for --render-dir.")
 def sim_nao_command(port, host, render_dir, render_every):
     """Serve a simulated Nao (ALMotion over qi, like NAOqi on a robot) until Ctrl-C."""
+    # A shell starts background jobs with SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt: take Ctrl-C (and the SIGINT a supervisor sends) back explicitly.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     motion = SimulatedMotion()
     session, url = serve(port, host, motion)
     click.echo(f"simulated Nao serving ALMotion at {url}; Ctrl-C stops it", err=True)
