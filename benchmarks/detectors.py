@@ -27,6 +27,7 @@ from demoscrub.benchmark.detection import (
     synthetic_table,
 )
 from demoscrub.benchmark.generator import MISLEADING_SHARES, REGIMES
+from demoscrub.report.figures import detectors_figure
 
 
 def markdown(frame: pd.DataFrame, digits: int = 4) -> str:
@@ -52,6 +53,7 @@ def main() -> None:
     parser.add_argument("--sample-size", type=int, default=16,
                         help="leave-one-out retrainings per regime (0: skip the explanation)")
     parser.add_argument("--csv", help="also write the detector table to this CSV file")
+    parser.add_argument("--figure", help="also draw the detector table into this PNG file")
     parser.add_argument("--synthetic", action="store_true",
                         help="only the small generated sets (mlp policy)")
     args = parser.parse_args()
@@ -71,6 +73,9 @@ def main() -> None:
     if args.csv:
         with atomic_path(args.csv) as tmp:
             table.to_csv(tmp, index=False)
+    if args.figure:
+        with atomic_path(args.figure) as tmp:
+            detectors_figure(table).savefig(tmp, format="png", dpi=110)
     if args.sample_size:
         summaries = []
         for regime in args.regimes:

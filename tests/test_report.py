@@ -141,3 +141,23 @@ def test_detector_study_appears_when_given(results):
                                               "seconds": "13"}]
     skipped = pages.build_page(results, {**meta, "detector_study": "skipped"})
     assert any(isinstance(b, pages.Paragraph) and "not of --quick" in b.text for b in skipped)
+
+
+def test_detector_study_gets_its_table_and_figure(results, written, tmp_path):
+    rows = [{"detector": name, "regime": regime, "share": share, "auroc": auroc,
+             "average_precision": auroc, "r": 0.5, "n_removed": 10, "misleading_removed": 8,
+             "n_misleading": 9, "pcr_before": 20.0, "pcr_after": 40.0 + 10 * auroc,
+             "pcr_oracle": 55.0, "seconds": 1.0, "derive_seconds": 2.0}
+            for regime in ("iid", "sessions") for share in (0.08, 0.32)
+            for name, auroc in (("paper", 0.7), ("cv-residual", 0.99))]
+    table = pd.DataFrame(rows)
+    meta = {"command": "demoscrub reproduce <test>", "seconds": 1.0, "quick": False,
+            "regimes": list(results)}
+    paths = pages.write_report(tmp_path, results, meta, written[2], table)
+    figure = tmp_path / "figures" / f"{pages.DETECTORS_FIGURE}.png"
+    assert figure in paths and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    markdown = (tmp_path / "report.md").read_text()
+    assert "## Detectors x regimes x corruption levels" in markdown
+    assert f"figures/{pages.DETECTORS_FIGURE}.png" in markdown
+    assert markdown.count("| cv-residual | sessions |") == 2
+    assert json.loads((tmp_path / "results.json").read_text())["detector_table"][1]["auroc"] == 0.99

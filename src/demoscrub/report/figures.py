@@ -261,3 +261,39 @@ def gallery_figure(results: Mapping) -> Figure:
 def _fmt(value: float | None, digits: int) -> str:
     return "n/a" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
 
+
+
+def detectors_figure(table: pd.DataFrame) -> Figure:
+    """The detector study: AUROC of each detector per regime and share, and the test PCR after
+    Algorithm 1 on its scores against the oracle's (line) and the corrupted set's (dashed)."""
+    cases = list(dict.fromkeys(zip(table["regime"], table["share"], strict=True)))
+    detectors = list(dict.fromkeys(table["detector"]))
+    colours = dict(zip(detectors, ("tab:olive", "tab:orange", "tab:purple", "tab:blue",
+                                   "tab:brown", "tab:pink"), strict=False))
+    fig = Figure(figsize=(11.0, 3.6))
+    auroc_ax, pcr_ax = fig.subplots(1, 2)
+    width = 0.8 / len(detectors)
+    x = np.arange(len(cases))
+    rows = table.set_index(["detector", "regime", "share"])
+    for k, name in enumerate(detectors):
+        offset = (k - (len(detectors) - 1) / 2) * width
+        auroc = [rows.loc[(name, *case), "auroc"] for case in cases]
+        pcr = [rows.loc[(name, *case), "pcr_after"] for case in cases]
+        auroc_ax.bar(x + offset, auroc, width, label=name, color=colours.get(name))
+        pcr_ax.bar(x + offset, pcr, width, label=name, color=colours.get(name))
+    first = table.drop_duplicates(["regime", "share"]).set_index(["regime", "share"])
+    for i, case in enumerate(cases):
+        span = (i - 0.45, i + 0.45)
+        pcr_ax.plot(span, [first.loc[case, "pcr_oracle"]] * 2, color=STAGE_COLOURS["oracle"],
+                    label="oracle" if i == 0 else None)
+        pcr_ax.plot(span, [first.loc[case, "pcr_before"]] * 2, "--",
+                    color=STAGE_COLOURS["before"], label="before" if i == 0 else None)
+    labels = [f"{regime}\n{100 * share:g} %" for regime, share in cases]
+    for ax, title in ((auroc_ax, "AUROC (misleading vs correct)"),
+                      (pcr_ax, "test PCR after Algorithm 1 (%)")):
+        ax.set_xticks(x, labels, fontsize=8)
+        ax.set_title(title, fontsize=10)
+    auroc_ax.set_ylim(0.5, 1.0)
+    pcr_ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    return fig

@@ -440,6 +440,10 @@ FIGURES: tuple[tuple[str, Callable[[Mapping], Figure], str], ...] = (
 FIGURE_DPI = 90
 
 
+#: The picture of the detector study (one for all regimes).
+DETECTORS_FIGURE = "detectors"
+
+
 def figure_name(name: str, regime: str) -> str:
     return f"{name}_{regime}"
 
@@ -574,6 +578,9 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
                   "training demonstrations) because its trainings are full derivations: "
                   "AUROC and average precision of each detector, Algorithm 1 at alpha 0.10 on "
                   "its scores, and the test PCR before, after and for the oracle."),
+            Picture(DETECTORS_FIGURE, "The detection study: AUROC per detector, and the test "
+                    "PCR after Algorithm 1 on each detector's scores against the oracle (line) "
+                    "and the corrupted set (dashed)."),
         ]
     elif meta.get("detector_study") == "skipped":
         blocks.append(Paragraph("The detectors x regimes x corruption levels table "
@@ -705,6 +712,10 @@ def write_report(
     from :func:`render_figures`) into ``out_dir``, each file atomically; return their paths."""
     out_dir = Path(out_dir)
     written = []
+    if detector_table is not None:
+        buffer = io.BytesIO()
+        figures.detectors_figure(detector_table).savefig(buffer, format="png", dpi=FIGURE_DPI)
+        images = {**images, DETECTORS_FIGURE: buffer.getvalue()}
     for name, data in images.items():
         path = out_dir / "figures" / f"{name}.png"
         with atomic_path(path) as tmp:
