@@ -253,9 +253,10 @@ def detector_option(f):
     "--device",
     default="cpu",
     show_default=True,
-    help="Where the influence computation runs: cpu, cuda or cuda:N. Under torchrun "
-    "(torchrun --nproc-per-node P -m demoscrub influence ...) each process scores a shard of "
-    "TRAIN, with gloo on CPU and NCCL on CUDA; rank 0 writes the outputs.",
+    help="Where the influence computation of --detector paper runs: cpu, cuda or cuda:N. Under "
+    "torchrun (torchrun --nproc-per-node P -m demoscrub influence --detector paper ...) each "
+    "process scores a shard of TRAIN, with gloo on CPU and NCCL on CUDA; rank 0 writes the "
+    "outputs.",
 )
 @detector_option
 @columns_options
