@@ -127,8 +127,10 @@ def check_detector_options(detector: str) -> None:
     ]
     if given:
         flags = ", ".join(f"--{name}" for name in given)
+        verb, pronoun = ("applies", "it") if len(given) == 1 else ("apply", "them")
         raise DemoscrubError(
-            f"{flags} apply to --detector paper only; --detector {detector} does not use them"
+            f"{flags} {verb} to --detector paper only; --detector {detector} does not use "
+            f"{pronoun}"
         )
 
 
@@ -417,7 +419,7 @@ def influence_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
     default=0.10,
     show_default=True,
     type=click.FloatRange(0, 1),
-    help="Threshold of the negative-influence proportion r (Algorithm 1).",
+    help="Threshold of the negative proportion r of the scores (Algorithm 1, eq. 12).",
 )
 @click.option(
     "--strategy",
@@ -615,8 +617,8 @@ def clean(
         summary,
         as_json,
         [
-            f"negative-influence proportion r = {h.r_before:.4f} before, {h.r_after:.4f} after "
-            f"(alpha = {alpha})",
+            f"{detector} scores: negative proportion r = {h.r_before:.4f} before, "
+            f"{h.r_after:.4f} after (alpha = {alpha})",
             f"removed {len(h.removed)} of {h.n_total} {unit} ({n_removed_rows} rows); "
             f"kept {int(outcome.kept_rows.sum())}",
             *(f"wrote {w}" for w in written),
