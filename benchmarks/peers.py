@@ -1,6 +1,7 @@
 """demoscrub side by side with the influence libraries: same policy, data and quantity.
 
-    make bench-peers            (creates .venv-peers with benchmarks/requirements-peers.txt)
+    make bench-peers            (creates .venv-peers with benchmarks/requirements-peers.txt;
+                                 N = 7200, the ConvNet and the 103k MLP)
     .venv-peers/bin/python benchmarks/peers.py [--sizes 7200,100000] [--policies convnet,mlp]
 
 The quantity: every training demonstration's influence on the mean reference loss (eq. 11) at the
@@ -263,7 +264,9 @@ def prepare(folder: Path, policy: str, n: int, max_iter: int, threads: int) -> d
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", default="7200,100000")
+    parser.add_argument("--sizes", default="7200",
+                        help="training set sizes, e.g. 7200,100000 (100k with the 103k MLP "
+                        "takes hours on a small CPU)")
     parser.add_argument("--policies", default="convnet,mlp")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--timeout", type=float, default=600,
