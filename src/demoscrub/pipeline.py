@@ -46,11 +46,12 @@ def fit_policy(
     loss_fn: LossFn = mse,
     limiting_filter: LimitingFilter | None = None,
     max_iter: int = 1000,
+    polish: bool = True,
     quiet: bool = True,
     **config,
 ) -> tuple[TrainedPolicy, DerivationReport]:
     """Derive a policy from ``train`` (eq. 1-2): by name (``linear``, ``mlp``, ``convnet``, ...) or
-    any module, trained in place."""
+    any module, trained in place. ``polish=False`` skips the Newton steps after L-BFGS."""
     if isinstance(policy, str):
         name = policy
         if name == NaoImitationPolicy.name:
@@ -63,7 +64,8 @@ def fit_policy(
         name, module = getattr(policy, "name", type(policy).__name__), policy
     l2 = default_l2(name) if l2 is None else l2
     report = derive_policy(
-        module, train.states, train.actions, l2=l2, loss_fn=loss_fn, max_iter=max_iter, quiet=quiet
+        module, train.states, train.actions, l2=l2, loss_fn=loss_fn, max_iter=max_iter,
+        polish=polish, quiet=quiet,
     )
     if limiting_filter is not None:
         limiting_filter = limiting_filter.aligned(train.action_names)
