@@ -56,6 +56,16 @@ def test_training_reaches_a_minimum_and_is_deterministic():
     assert not np.array_equal(a.predict(train.states), c.predict(train.states))
 
 
+def test_the_newton_polish_only_ever_lowers_the_gradient_norm():
+    train, _, _ = make_sets(n_train=150, seed=8)
+    plain, plain_report = fit_policy(train, "mlp", hidden=(8,), max_iter=40, polish=False)
+    polished, report = fit_policy(train, "mlp", hidden=(8,), max_iter=40)
+    # Same L-BFGS start and budget; the polish adds Newton steps, each taken only if it helps.
+    assert plain_report.iterations < report.iterations
+    assert report.grad_norm < 0.75 * plain_report.grad_norm
+    assert report.train_loss <= plain_report.train_loss
+
+
 def test_inputs_are_standardised_inside_so_pixel_scale_does_not_matter():
     train, _, _ = make_sets(n_train=150, d=4, k=2, seed=4)
     pixels = train.subset(np.arange(len(train)))
