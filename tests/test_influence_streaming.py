@@ -133,3 +133,20 @@ def test_given_damping_skips_the_lanczos_pass_and_keeps_the_result(problem):
     assert given.diagnostics["max_eigenvalue"] == pytest.approx(
         chosen.diagnostics["max_eigenvalue"], rel=1e-2
     )
+
+
+def test_a_solve_stopped_on_negative_curvature_says_so():
+    """CG stops where H + lambda I is not positive definite; the result carries a warning."""
+    from demoscrub.influence.scores import TRUSTED_RESIDUAL, solve_warnings
+    from demoscrub.influence.solvers import Solution
+
+    rng = np.random.default_rng(5)
+    q, _ = np.linalg.qr(rng.normal(size=(10, 10)))
+    h = torch.as_tensor(q @ np.diag(np.linspace(-2.0, 5.0, 10)) @ q.T)
+    stopped = solve_cg(lambda v: h @ v, torch.as_tensor(rng.normal(size=10)), damping=0.01)
+    assert stopped.min_eigenvalue is not None and stopped.min_eigenvalue < 0
+    assert stopped.residual > TRUSTED_RESIDUAL
+    (warning,) = solve_warnings(stopped)
+    assert "negative curvature" in warning and "--curvature gauss-newton" in warning
+    fine = Solution(torch.zeros(3), "cg", 0.1, residual=1e-4, iterations=3)
+    assert solve_warnings(fine) == []

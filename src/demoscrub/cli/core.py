@@ -366,6 +366,13 @@ def influence(
             f"wrote {out}" + (f" and {episodes_csv}" if episodes_csv else ""),
         ],
     )
+    _warn(result.diagnostics)
+
+
+def _warn(diagnostics: dict) -> None:
+    """The computation's warnings, one line each on stderr (also in --json's diagnostics)."""
+    for warning in diagnostics.get("warnings", []):
+        click.echo(f"demoscrub: warning: {warning}", err=True)
 
 
 def _diagnostics_line(d: dict) -> str:
@@ -624,6 +631,7 @@ def clean(
             *(f"wrote {w}" for w in written),
         ],
     )
+    _warn(outcome.result.diagnostics)
 
 
 def removal_log(data: DemoSet, outcome) -> pd.DataFrame:

@@ -36,6 +36,9 @@ from demoscrub.influence.solvers import (
 from demoscrub.progress import progress_bar
 
 DIRECT_MAX_PARAMS = 500
+#: A solve that ends above this relative residual did not solve: its influences are not to be
+#: trusted, and the result says so.
+TRUSTED_RESIDUAL = 1e-2
 DEFAULT_DAMPING_REL = 1e-3
 DEFAULT_CG_TOL = 1e-3
 FLOAT32_CG_TOL = 1e-5
@@ -338,5 +341,21 @@ def streamed_influence(
         "n_reference": n_ref,
         "device": str(theta.device),
         "seconds": timings,
+        "warnings": solve_warnings(solution),
     }
     return InfluenceResult(influence.numpy(), diagnostics)
+
+
+def solve_warnings(solution: Solution) -> list[str]:
+    """What a user must hear about the solve: it stopped far from the solution (CG meets
+    negative curvature when theta is not a minimum and lambda is smaller than the most negative
+    eigenvalue)."""
+    if solution.residual <= TRUSTED_RESIDUAL:
+        return []
+    reason = ""
+    if solution.min_eigenvalue is not None and solution.min_eigenvalue < 0:
+        reason = (f" on negative curvature (estimate {solution.min_eigenvalue:.2g}): H + lambda I "
+                  "is not positive definite, theta is probably not a minimum")
+    return [f"the {solution.solver} solve stopped at relative residual {solution.residual:.2g}"
+            f"{reason}; the influences are unreliable: derive the policy further, raise "
+            "--damping or use --curvature gauss-newton"]
