@@ -35,8 +35,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from influence_scaling import task_batch  # noqa: E402
 
 N_REF = 2292
-#: The largest training set whose policy gets the Newton polish after L-BFGS.
-POLISH_MAX_N = 10_000
 #: Training demonstrations per batch where a peer forms per-demonstration gradients.
 TRAIN_CHUNK = 1024
 DIRECT_MAX_PARAMS = 20_000
@@ -250,10 +248,9 @@ def prepare(folder: Path, policy: str, n: int, max_iter: int, threads: int) -> d
     if name == "convnet" and train.state_dim % 2:
         config["coords"] = 1
     start = time.perf_counter()
-    # The same theta_hat serves every method; a Newton polish of a 103k-parameter policy on 100k
-    # demonstrations would take longer than all of them, so large sets stop after L-BFGS.
-    trained, report = fit_policy(train, name, max_iter=max_iter, polish=n <= POLISH_MAX_N,
-                                 **config)
+    # Polished to a minimum: without it H + lambda I can be indefinite and CG stops early
+    # (benchmarks/README.md, the 103k MLP at N = 100k).
+    trained, report = fit_policy(train, name, max_iter=max_iter, **config)
     train_s = time.perf_counter() - start
     flat = FlatPolicy(trained.module, l2=report.l2)
     data = tuple(torch.as_tensor(x) for x in (train.states, train.actions, ref.states, ref.actions))
