@@ -84,19 +84,17 @@ def cv_residual(
     train.check_compatible(reference)
     start = time.perf_counter()
     fold = fold_assignment(train, folds, seed)
+    n_folds = int(fold.max() + 1)
     l2 = policy_l2(policy)
-    with progress_bar("cross-validated residuals", fold.max() + 2, quiet) as bar:
-        module, _, refit_scores, _, history = refit_rounds(
-            policy, train, reference, max_iter=max_iter, batch_size=batch_size
-        )
-        kept = trimmed_rows(refit_scores)
+    with progress_bar("cross-validated residuals", n_folds + 1, quiet) as bar:
+        refit = refit_rounds(policy, train, reference, max_iter=max_iter, batch_size=batch_size)
+        kept = trimmed_rows(refit.scores)
         bar.advance()
         losses = np.empty(len(train))
-        for f in range(fold.max() + 1):
+        for f in range(n_folds):
             held_out = fold == f
             fitted, _ = trimmed_refit(
-                module, train, reference, kept & ~held_out, l2=l2,
-                max_iter=fold_max_iter,
+                refit.module, train, reference, kept & ~held_out, l2=l2, max_iter=fold_max_iter
             )
             losses[held_out] = demonstration_losses(
                 fitted, train.states[held_out], train.actions[held_out], batch_size
@@ -108,8 +106,8 @@ def cv_residual(
         "tolerance": tolerance,
         "n_negative": int((scores < 0).sum()),
         "n_trimmed": int((~kept).sum()),
-        "folds": int(fold.max() + 1),
-        "rounds": history,
+        "folds": n_folds,
+        "rounds": refit.history,
         "n_train": len(train),
         "n_reference": len(reference),
         "seconds": {"total": time.perf_counter() - start},

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import time
+from typing import NamedTuple
 
 import numpy as np
 from torch import nn
@@ -87,6 +88,15 @@ def trimmed_refit(
     return module, report
 
 
+class Refit(NamedTuple):
+    """The last re-fitted module, its residual scores and tolerance, one record per round."""
+
+    module: nn.Module
+    scores: np.ndarray
+    tolerance: float
+    history: list[dict]
+
+
 def refit_rounds(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -96,9 +106,8 @@ def refit_rounds(
     max_iter: int = REFIT_MAX_ITER,
     batch_size: int = 8192,
     quiet: bool = True,
-) -> tuple[nn.Module, np.ndarray, np.ndarray, float, list[dict]]:
-    """The re-fit and re-score loop: (re-fitted module, the rows its last fit kept, scores,
-    tolerance, one record per round)."""
+) -> Refit:
+    """The re-fit and re-score loop."""
     if rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
     l2 = policy_l2(policy)
@@ -117,7 +126,7 @@ def refit_rounds(
             "refit_grad_norm": report.grad_norm,
             "refit_iterations": report.iterations,
         })
-    return module, kept, scores, tolerance, history
+    return Refit(module, scores, tolerance, history)
 
 
 def refit_residual(
@@ -137,14 +146,15 @@ def refit_residual(
     are accepted and ignored."""
     train.check_compatible(reference)
     start = time.perf_counter()
-    _, _, scores, tolerance, history = refit_rounds(
+    refit = refit_rounds(
         policy, train, reference, rounds=rounds, max_iter=max_iter, batch_size=batch_size,
         quiet=quiet,
     )
+    scores = refit.scores
     diagnostics = {
-        "tolerance": tolerance,
+        "tolerance": refit.tolerance,
         "n_negative": int((scores < 0).sum()),
-        "rounds": history,
+        "rounds": refit.history,
         "n_train": len(train),
         "n_reference": len(reference),
         "seconds": {"total": time.perf_counter() - start},
