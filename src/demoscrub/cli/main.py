@@ -2,22 +2,56 @@
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
+import warnings
 
 import click
+import numpy as np
 
 from demoscrub.errors import DemoscrubError
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C so that every cleanup that Ctrl-C runs (temporary
+    files removed, the robot rested) runs for them too."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _terminate(signum, _frame) -> None:
+    raise Terminated(signum)
+
+
+def take_termination_signals() -> None:
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` (only the main thread may)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for signum in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, _terminate)
+
+
 class Group(click.Group):
-    """Turns a :class:`DemoscrubError` into one line on stderr and exit status 2."""
+    """Turns a :class:`DemoscrubError` into one line on stderr and exit status 2; Ctrl-C,
+    SIGTERM and SIGHUP into an orderly exit (128 + the signal's number)."""
 
     def invoke(self, ctx: click.Context):
+        take_termination_signals()
         try:
-            return super().invoke(ctx)
+            # Overflow and invalid-value warnings are not the user's to read: a result they
+            # spoil is refused with a message of its own.
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                return super().invoke(ctx)
         except DemoscrubError as exc:
             click.echo(f"demoscrub: error: {exc}", err=True)
             sys.exit(2)
+        except Terminated as exc:
+            click.echo(f"demoscrub: stopped by {exc}", err=True)
+            sys.exit(128 + exc.signum)
         except KeyboardInterrupt:
             click.echo("demoscrub: interrupted", err=True)
             sys.exit(130)

@@ -1,0 +1,24 @@
+"""Option types shared by every command: numbers that must be finite."""
+
+from __future__ import annotations
+
+import math
+
+import click
+
+
+class Finite(click.FloatRange):
+    """A float in a range that also refuses NaN and infinity (``click.FloatRange`` lets NaN
+    through, since every comparison with NaN is false)."""
+
+    name = "finite float"
+
+    def convert(self, value, param, ctx):
+        number = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return super().convert(number, param, ctx)
+
+
+#: Any finite float.
+FINITE = Finite()
