@@ -60,12 +60,16 @@ def test_glob_patterns_override_the_convention(tmp_path):
         (lambda f: f.drop(columns=["action.a"]), "no action columns"),
         (
             lambda f: f.assign(**{"state.y": ["1", "2", "oops", "4", "5"]}),
-            "row 2, column 'state.y'",
+            # Data row 2 is file line 4, after the header: the line an editor shows.
+            "line 4, column 'state.y': 'oops' is not a number",
         ),
-        (lambda f: f.assign(**{"action.a": [0, 1, np.nan, 3, 4]}), "row 2, column 'action.a'"),
-        (lambda f: f.assign(**{"state.x": [0, np.inf, 2, 3, 4]}), "row 1, column 'state.x'"),
+        (
+            lambda f: f.assign(**{"action.a": [0, 1, np.nan, 3, 4]}),
+            "line 4, column 'action.a': nan is missing",
+        ),
+        (lambda f: f.assign(**{"state.x": [0, np.inf, 2, 3, 4]}), "line 3, column 'state.x'"),
         (lambda f: f.iloc[:1], "at least 2"),
-        (lambda f: f.assign(id=["a", "b", "a", "c", "d"]), "duplicate id 'a'"),
+        (lambda f: f.assign(id=["a", "b", "a", "c", "d"]), "line 4: duplicate id 'a'"),
     ],
 )
 def test_bad_tables_are_refused_with_the_place_named(tmp_path, edit, message):
@@ -83,11 +87,43 @@ def test_missing_file_and_unknown_format(tmp_path):
         read_demoset(tmp_path / "x.txt")
 
 
-def test_dimension_mismatch_between_sets():
+def test_dimension_mismatch_between_sets_names_the_extra_column():
     a = DemoSet(np.zeros((3, 2)), np.zeros((3, 1)), source="train.csv")
     b = DemoSet(np.zeros((3, 3)), np.zeros((3, 1)), source="ref.csv")
-    with pytest.raises(DemoscrubError, match="ref.csv has 3 state dimensions but train.csv has 2"):
+    with pytest.raises(
+        DemoscrubError, match="ref.csv: its state columns are not those of train.csv: "
+        "missing none, extra 'state.2'"
+    ):
         a.check_compatible(b)
+
+
+def test_columns_are_matched_by_name_not_position():
+    rng = np.random.default_rng(0)
+    a = DemoSet(rng.normal(size=(4, 2)), rng.normal(size=(4, 2)), ["s.x", "s.y"], ["a.u", "a.v"])
+    b = DemoSet(a.states[:, ::-1], a.actions[:, ::-1], ["s.y", "s.x"], ["a.v", "a.u"])
+    aligned = a.check_compatible(b)
+    np.testing.assert_array_equal(aligned.states, a.states)
+    np.testing.assert_array_equal(aligned.actions, a.actions)
+    assert aligned.state_names == a.state_names and aligned.action_names == a.action_names
+    renamed = DemoSet(a.states, a.actions, ["s.x", "s.z"], ["a.u", "a.v"], source="ref.csv")
+    with pytest.raises(DemoscrubError, match="missing 's.y', extra 's.z'"):
+        a.check_compatible(renamed)
+
+
+def test_line_numbers_count_blank_lines_and_quoted_newlines(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text(
+        'state.x,action.a,note\n1,2,"two\nlines"\n\n3,4,x\n5,oops,y\n'
+    )
+    with pytest.raises(DemoscrubError, match="line 6, column 'action.a': 'oops'"):
+        read_demoset(path)
+
+
+def test_a_repeated_header_is_refused_not_renamed(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text("state.x,state.x,action.a\n1,2,3\n4,5,6\n")
+    with pytest.raises(DemoscrubError, match="line 1: column 'state.x' appears more than once"):
+        read_demoset(path)
 
 
 def test_writing_is_atomic_and_never_touches_the_input(tmp_path):

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from demoscrub.data.checks import check_trainable
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
 from demoscrub.handling import Handling, group_influence, handle, rows_of_groups
@@ -51,7 +52,12 @@ def fit_policy(
     **config,
 ) -> tuple[TrainedPolicy, DerivationReport]:
     """Derive a policy from ``train`` (eq. 1-2): by name (``linear``, ``mlp``, ``convnet``, ...) or
-    any module, trained in place. ``polish=False`` skips the Newton steps after L-BFGS."""
+    any module, trained in place. ``polish=False`` skips the Newton steps after L-BFGS.
+
+    Values too large to train on, and a derivation that ends in a non-finite loss, raise a
+    :class:`DemoscrubError` rather than give a policy of NaNs.
+    """
+    check_trainable(train)
     if isinstance(policy, str):
         name = policy
         if name == NaoImitationPolicy.name:
@@ -67,6 +73,11 @@ def fit_policy(
         module, train.states, train.actions, l2=l2, loss_fn=loss_fn, max_iter=max_iter,
         polish=polish, quiet=quiet,
     )
+    if not np.isfinite(report.train_loss) or not np.isfinite(report.grad_norm):
+        raise DemoscrubError(
+            f"{train.source}: training ended with loss {report.train_loss:g}; its values are too "
+            "large (or too far apart) to train on: rescale them"
+        )
     if limiting_filter is not None:
         limiting_filter = limiting_filter.aligned(train.action_names)
     info = {"derivation": report.to_dict(), "seed": seed, "n_train": len(train)}
@@ -113,7 +124,7 @@ def compute_influence(
     """
     from demoscrub.influence import distributed
 
-    train.check_compatible(reference)
+    reference = train.check_compatible(reference)
     module = _module_of(policy)
     if l2 is None:
         derivation = policy.info.get("derivation", {}) if isinstance(policy, TrainedPolicy) else {}
@@ -200,7 +211,7 @@ def clean(
     derivation and the detector's random choices."""
     from demoscrub.detectors import DEFAULT_DETECTOR, detect
 
-    train.check_compatible(reference)
+    reference = train.check_compatible(reference)
     derivation = None
     if not isinstance(policy, TrainedPolicy):
         policy, derivation = fit_policy(

@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import click
 import numpy as np
 import pandas as pd
 
-from demoscrub.atomic import atomic_path
-from demoscrub.cli.sources import dataset_options, load_sets, write_decision
+from demoscrub.atomic import all_or_nothing
+from demoscrub.cli.options import Finite
+from demoscrub.cli.paths import Command, Input, Output
+from demoscrub.cli.sources import (
+    check_out_suffix,
+    dataset_options,
+    load_set,
+    load_sets,
+    write_decision,
+)
+from demoscrub.data.checks import implausible_warning
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.io import read_demoset, write_demoset
+from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
 from demoscrub.influence import distributed
 from demoscrub.influence.curvature import CURVATURES
@@ -47,12 +55,12 @@ def policy_options(f):
     f = click.option(
         "--limits",
         "limits_path",
-        type=click.Path(dir_okay=False),
+        type=Input(dir_okay=False),
         help="Limiting filter: JSON {name: [low, high]} or CSV name,low,high.",
     )(f)
     f = click.option(
         "--l2",
-        type=float,
+        type=Finite(min=0),
         default=None,
         help="Ridge penalty (l2/2)||theta||^2 of policy derivation "
         "(default 0 for linear, 1e-4 for networks).",
@@ -60,6 +68,7 @@ def policy_options(f):
     f = click.option(
         "--policy",
         "policy_spec",
+        type=Input(),
         default="mlp",
         show_default=True,
         help="Policy to derive: linear, mlp, convnet (or a domain policy), or a saved "
@@ -91,7 +100,7 @@ def influence_options(f):
     )(f)
     f = click.option(
         "--damping",
-        type=float,
+        type=Finite(min=0, min_open=True),
         default=None,
         help="Damping lambda of (H + lambda I); default 1e-3 x the largest eigenvalue.",
     )(f)
@@ -134,6 +143,13 @@ def check_detector_options(detector: str) -> None:
         )
 
 
+def _warn_implausible(*sets: DemoSet) -> None:
+    for demos in sets:
+        warning = implausible_warning(demos)
+        if warning:
+            click.echo(f"demoscrub: warning: {warning}", err=True)
+
+
 def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
     """A saved policy file, or a policy derived from ``train`` by name."""
     from demoscrub.pipeline import fit_policy
@@ -141,14 +157,13 @@ def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
     limiting = read_limiting_filter(limits_path) if limits_path else None
     if spec.endswith(".pt"):
         policy = load_policy(spec)
-        if (
-            len(policy.state_names) != train.state_dim
-            or len(policy.action_names) != train.action_dim
-        ):
+        if list(policy.state_names) != list(train.state_names) or list(
+            policy.action_names
+        ) != list(train.action_names):
             raise DemoscrubError(
-                f"{spec}: policy maps {len(policy.state_names)} states to "
-                f"{len(policy.action_names)} actions, but {train.source} has "
-                f"{train.state_dim} and {train.action_dim}"
+                f"{spec}: the policy was derived on other columns than {train.source} holds "
+                f"(its states {policy.state_names[:4]}..., actions "
+                f"{policy.action_names[:4]}...); columns are matched by name"
             )
         if limiting is not None:
             policy.limiting_filter = limiting.aligned(policy.action_names)
@@ -179,9 +194,8 @@ def _jsonable(value):
     return str(value)
 
 
-def _write_frame(frame: pd.DataFrame, path: str) -> None:
-    with atomic_path(path) as tmp:
-        frame.to_csv(tmp, index=False)
+def _write_frame(frame: pd.DataFrame, path) -> None:
+    frame.to_csv(path, index=False)
 
 
 def _derivation_line(report) -> str:
@@ -194,12 +208,34 @@ def _derivation_line(report) -> str:
     )
 
 
-@click.command()
-@click.argument("train_path", metavar="TRAIN", type=click.Path())
+def selection_options(f):
+    """Options choosing one set from an episodic data set (``train``, ``evaluate``)."""
+    f = click.option(
+        "--episodes", metavar="LIST", help="Episodes to use (comma-separated indices or names)."
+    )(f)
+    f = click.option("--mask", metavar="KEY", help="robomimic filter key selecting the demos.")(f)
+    f = click.option(
+        "--action-key", metavar="KEY", help="Action key (robomimic 'actions', LeRobot 'action')."
+    )(f)
+    f = click.option(
+        "--obs-keys",
+        metavar="KEYS",
+        help="Observation keys forming the state, comma-separated (robomimic: required; "
+        "LeRobot: default observation.state).",
+    )(f)
+    return f
+
+
+@click.command(cls=Command)
+@click.argument("train_path", metavar="TRAIN", type=Input())
 @click.option(
-    "--out", required=True, type=click.Path(dir_okay=False), help="Where to save the policy."
+    "--out",
+    required=True,
+    type=Output(suffixes=(".pt",)),
+    help="Where to save the policy (.pt).",
 )
 @columns_options
+@selection_options
 @policy_options
 @common_options
 def train(
@@ -207,6 +243,10 @@ def train(
     out,
     state_cols,
     action_cols,
+    obs_keys,
+    action_key,
+    mask,
+    episodes,
     policy_spec,
     l2,
     limits_path,
@@ -215,10 +255,18 @@ def train(
     as_json,
     quiet,
 ):
-    """Derive a policy from TRAIN (eq. 1-2) and save it."""
-    data = read_demoset(train_path, state_cols, action_cols)
+    """Derive a policy from TRAIN (eq. 1-2) and save it.
+
+    TRAIN is a CSV/Parquet/NPZ table, a robomimic HDF5 file, a LeRobot folder or a Minari data
+    set."""
+    data = load_set(
+        train_path, state_cols=state_cols, action_cols=action_cols, obs_keys=obs_keys,
+        action_key=action_key, mask=mask, episodes=episodes,
+    )
+    _warn_implausible(data)
     policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
-    save_policy(policy, out)
+    with all_or_nothing() as staging:
+        save_policy(policy, staging.file(out))
     summary = {"policy": out, "derivation": None if report is None else report.to_dict()}
     _emit(summary, as_json, [_derivation_line(report), f"saved {out}"])
 
@@ -236,19 +284,19 @@ def detector_option(f):
     )(f)
 
 
-@click.command()
-@click.argument("train_path", metavar="TRAIN", type=click.Path())
-@click.argument("ref_path", metavar="[REF]", type=click.Path(), required=False)
+@click.command(cls=Command)
+@click.argument("train_path", metavar="TRAIN", type=Input())
+@click.argument("ref_path", metavar="[REF]", type=Input(), required=False)
 @click.option(
     "--out",
     required=True,
-    type=click.Path(dir_okay=False),
+    type=Output(suffixes=(".csv",)),
     help="CSV of scores: row, id, episode, influence (the detector's signed score; the "
     "influence itself with --detector paper), negative.",
 )
 @click.option(
     "--episodes-csv",
-    type=click.Path(dir_okay=False),
+    type=Output(suffixes=(".csv",)),
     help="Also write per-episode influences (sum over steps) to this CSV.",
 )
 @click.option(
@@ -326,6 +374,10 @@ def influence(
         ref_episodes=ref_episodes,
     )
     data, reference = sets.train, sets.reference
+    if episodes_csv and data.episodes is None:
+        raise DemoscrubError(f"{data.source}: --episodes-csv needs an 'episode' column")
+    if rank == 0:
+        _warn_implausible(data, reference)
     policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
     result = detect(
         detector,
@@ -343,9 +395,12 @@ def influence(
     )
     if rank != 0:
         return
-    _write_frame(influence_frame(data, result.influence), out)
-    if episodes_csv:
-        _write_episode_table(data, result.influence, np.zeros(len(data), bool), episodes_csv)
+    with all_or_nothing() as staging:
+        _write_frame(influence_frame(data, result.influence), staging.file(out))
+        if episodes_csv:
+            _write_episode_table(
+                data, result.influence, np.zeros(len(data), bool), staging.file(episodes_csv)
+            )
     negative = int(result.negative.sum())
     summary = {
         "out": out,
@@ -404,12 +459,12 @@ def influence_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
     return pd.DataFrame(columns)
 
 
-@click.command()
-@click.argument("train_path", metavar="TRAIN", type=click.Path())
-@click.argument("ref_path", metavar="[REF]", type=click.Path(), required=False)
+@click.command(cls=Command)
+@click.argument("train_path", metavar="TRAIN", type=Input())
+@click.argument("ref_path", metavar="[REF]", type=Input(), required=False)
 @click.option(
     "--out",
-    type=click.Path(dir_okay=False),
+    type=Output(),
     help="Tables: the improved training set (format from the suffix). robomimic: the "
     "copy with the new filter key. LeRobot: the episodes-to-delete file for "
     "lerobot-edit-dataset. Minari: kept episode ids (JSON). Inputs are never "
@@ -418,14 +473,14 @@ def influence_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
 @click.option(
     "--removed",
     "removed_path",
-    type=click.Path(dir_okay=False),
+    type=Output(suffixes=(".csv",)),
     help="Removal log CSV: order, row, id, influence.",
 )
 @click.option(
     "--alpha",
     default=0.10,
     show_default=True,
-    type=click.FloatRange(0, 1),
+    type=Finite(0, 1),
     help="Threshold of the negative proportion r of the scores (Algorithm 1, eq. 12).",
 )
 @click.option(
@@ -453,14 +508,14 @@ def influence_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
 )
 @click.option(
     "--episodes-csv",
-    type=click.Path(dir_okay=False),
+    type=Output(suffixes=(".csv",)),
     help="Per-episode influence, decision and rank as CSV.",
 )
 @click.option(
     "--figure",
     "figure_path",
-    type=click.Path(dir_okay=False),
-    help="Bar chart of per-episode influence (removed ones highlighted), PNG.",
+    type=Output(suffixes=(".png", ".pdf", ".svg")),
+    help="Bar chart of per-episode influence (removed ones highlighted): PNG, PDF or SVG.",
 )
 @click.option(
     "--mask-name",
@@ -475,7 +530,7 @@ def influence_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
 )
 @click.option(
     "--out-dataset",
-    type=click.Path(file_okay=False),
+    type=Output(folder=True),
     help="LeRobot: also write a new data set folder without the removed episodes.",
 )
 @detector_option
@@ -530,11 +585,16 @@ def clean(
         raise DemoscrubError(
             "--out is required (or --in-place for robomimic, --out-dataset for LeRobot)"
         )
-    if out is not None and Path(out).resolve() == Path(train_path).resolve():
-        raise DemoscrubError(
-            f"--out {out} is the input; demoscrub never overwrites its input "
-            "(robomimic: --in-place adds the filter key explicitly)"
-        )
+    from demoscrub.data.episodic import detect_format
+
+    fmt = detect_format(train_path)
+    check_out_suffix(fmt, out)
+    if in_place and fmt != "robomimic":
+        raise DemoscrubError("--in-place applies to robomimic files only")
+    if fmt == "table" and out is None:
+        raise DemoscrubError("--out is required for tables: where to write the improved set")
+    if out_dataset is not None and fmt != "lerobot":
+        raise DemoscrubError("--out-dataset applies to LeRobot data sets only")
     sets = load_sets(
         train_path,
         ref_path,
@@ -547,14 +607,15 @@ def clean(
         train_episodes=train_episodes,
         ref_episodes=ref_episodes,
     )
-    if in_place and sets.fmt != "robomimic":
-        raise DemoscrubError("--in-place applies to robomimic files only")
-    if sets.fmt == "table" and out is None:
-        raise DemoscrubError("--out is required for tables: where to write the improved set")
     data, reference = sets.train, sets.reference
+    if (episodes_csv or figure_path) and data.episodes is None:
+        raise DemoscrubError(f"{data.source}: per-episode output needs an 'episode' column")
     if group_by is None:
         group_by = "episode" if sets.fmt != "table" else None
     group_by = None if group_by == "none" else group_by
+    if group_by == "episode" and data.episodes is None:
+        raise DemoscrubError(f"{data.source}: --group-by episode needs an 'episode' column")
+    _warn_implausible(data, reference)
     policy, _ = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
     outcome = run_clean(
         data,
@@ -578,33 +639,32 @@ def clean(
             "every demonstration would be removed (all scores negative); "
             "check that the reference set shows the same task"
         )
-    if sets.fmt == "table":
-        write_demoset(outcome.improved(data), out)
-        written = [out]
-    else:
-        written = write_decision(
-            sets,
-            outcome.kept_rows,
-            out,
-            in_place=in_place,
-            mask_name=mask_name,
-            out_dataset=out_dataset,
-        )
-    if removed_path:
-        _write_frame(removal_log(data, outcome), removed_path)
-        written.append(removed_path)
-    if episodes_csv or figure_path:
-        from demoscrub.data.episodic import episode_table, plot_episode_influence
+    from demoscrub.data.episodic import episode_table, plot_episode_influence
 
-        if data.episodes is None:
-            raise DemoscrubError(f"{data.source}: per-episode output needs an 'episode' column")
-        table = episode_table(data.episodes, outcome.result.influence, ~outcome.kept_rows)
-        if episodes_csv:
-            _write_frame(table, episodes_csv)
-            written.append(episodes_csv)
-        if figure_path:
-            plot_episode_influence(table, figure_path)
-            written.append(figure_path)
+    written = [] if sets.fmt != "table" else [out]
+    with all_or_nothing() as staging:
+        if removed_path:
+            _write_frame(removal_log(data, outcome), staging.file(removed_path))
+        if episodes_csv or figure_path:
+            table = episode_table(data.episodes, outcome.result.influence, ~outcome.kept_rows)
+            if episodes_csv:
+                _write_frame(table, staging.file(episodes_csv))
+            if figure_path:
+                plot_episode_influence(table, staging.file(figure_path))
+        if sets.fmt == "table":
+            write_demoset(outcome.improved(data), staging.file(out))
+        else:
+            # Last: with --in-place it replaces TRAIN, once everything else has been written.
+            written += write_decision(
+                sets,
+                outcome.kept_rows,
+                staging,
+                out,
+                in_place=in_place,
+                mask_name=mask_name,
+                out_dataset=out_dataset,
+            )
+    written += [p for p in (removed_path, episodes_csv, figure_path) if p]
     h = outcome.handling
     unit = "episodes" if group_by else "demonstrations"
     n_removed_rows = int((~outcome.kept_rows).sum())
@@ -666,40 +726,62 @@ def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
     return pd.concat(parts, ignore_index=True)
 
 
-@click.command()
-@click.argument("policy_path", metavar="POLICY", type=click.Path())
-@click.argument("test_path", metavar="TEST", type=click.Path())
+@click.command(cls=Command)
+@click.argument("policy_path", metavar="POLICY", type=Input(dir_okay=False))
+@click.argument("test_path", metavar="TEST", type=Input())
 @click.option(
     "--pcr-threshold",
     default=DEFAULT_PCR_THRESHOLD,
     show_default=True,
+    type=Finite(min=0, min_open=True),
     help="PCR counts a test demonstration as correct within this Euclidean distance.",
 )
 @click.option(
     "--errors",
     "errors_path",
-    type=click.Path(dir_okay=False),
+    type=Output(suffixes=(".csv",)),
     help="Write each test demonstration's Euclidean error to this CSV.",
 )
 @columns_options
+@selection_options
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
-def evaluate(policy_path, test_path, pcr_threshold, errors_path, state_cols, action_cols, as_json):
-    """PCR and MSE of a saved POLICY on the test set TEST (limiting filter applied)."""
+def evaluate(
+    policy_path,
+    test_path,
+    pcr_threshold,
+    errors_path,
+    state_cols,
+    action_cols,
+    obs_keys,
+    action_key,
+    mask,
+    episodes,
+    as_json,
+):
+    """PCR and MSE of a saved POLICY on the test set TEST (limiting filter applied).
+
+    TEST's columns are matched to the policy's by name; it may be a table or an episodic data
+    set, like TRAIN."""
     policy: TrainedPolicy = load_policy(policy_path)
-    test = read_demoset(test_path, state_cols, action_cols)
-    if test.state_dim != len(policy.state_names) or test.action_dim != len(policy.action_names):
-        raise DemoscrubError(
-            f"{test_path} has {test.state_dim} state and {test.action_dim} action columns; "
-            f"the policy expects {len(policy.state_names)} and {len(policy.action_names)}"
-        )
+    test = load_set(
+        test_path, state_cols=state_cols, action_cols=action_cols, obs_keys=obs_keys,
+        action_key=action_key, mask=mask, episodes=episodes,
+    ).aligned(policy.state_names, policy.action_names, f"the policy {policy_path}")
+    _warn_implausible(test)
     predicted = policy.predict(test.states)
+    if not np.isfinite(predicted).all():
+        raise DemoscrubError(
+            f"{test_path}: the policy's predictions are not finite; its values are too large "
+            "for the policy"
+        )
     score, error = pcr(predicted, test.actions, pcr_threshold), mse(predicted, test.actions)
-    if errors_path:
-        frame = {"row": np.arange(len(test))}
-        if test.ids is not None:
-            frame["id"] = test.ids
-        frame["error"] = euclidean_errors(predicted, test.actions)
-        _write_frame(pd.DataFrame(frame), errors_path)
+    with all_or_nothing() as staging:
+        if errors_path:
+            frame = {"row": np.arange(len(test))}
+            if test.ids is not None:
+                frame["id"] = test.ids
+            frame["error"] = euclidean_errors(predicted, test.actions)
+            _write_frame(pd.DataFrame(frame), staging.file(errors_path))
     summary = {"pcr": score, "mse": error, "pcr_threshold": pcr_threshold, "n_test": len(test)}
     _emit(
         summary,

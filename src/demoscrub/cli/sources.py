@@ -8,7 +8,9 @@ from pathlib import Path
 
 import click
 import numpy as np
+import pandas as pd
 
+from demoscrub.atomic import Staging
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
 
@@ -72,6 +74,46 @@ def _episode_list(value: str | None, fmt: str) -> list | None:
     return items
 
 
+def _check_keys(path, fmt, state_cols, action_cols, obs_keys, action_key, masks) -> tuple:
+    """The column selection for ``fmt``: --state-cols/--action-cols for tables, --obs-keys/
+    --action-key for data sets."""
+    if fmt == "table":
+        if obs_keys or action_key or any(masks):
+            raise DemoscrubError(
+                f"{path}: --obs-keys/--action-key/--*-mask apply to robomimic, LeRobot and "
+                "Minari data sets; for tables use --state-cols/--action-cols"
+            )
+        return state_cols, action_cols
+    if state_cols or action_cols:
+        raise DemoscrubError(
+            f"{path} is a {fmt} data set: use --obs-keys/--action-key, "
+            "not --state-cols/--action-cols"
+        )
+    return obs_keys, action_key
+
+
+def load_set(
+    path,
+    *,
+    state_cols=None,
+    action_cols=None,
+    obs_keys=None,
+    action_key=None,
+    mask=None,
+    episodes=None,
+) -> DemoSet:
+    """One demonstration set from a table or an episodic data set (``train``, ``evaluate``)."""
+    from demoscrub.data.episodic import detect_format, read_episodic
+
+    if not Path(path).exists():
+        raise DemoscrubError(f"{path}: no such file or folder")
+    fmt = detect_format(path)
+    keys, action = _check_keys(path, fmt, state_cols, action_cols, obs_keys, action_key, [mask])
+    return read_episodic(
+        path, obs_keys=keys, action_key=action, mask=mask, episodes=_episode_list(episodes, fmt)
+    )
+
+
 def load_sets(
     train_path,
     ref_path,
@@ -85,24 +127,16 @@ def load_sets(
     train_episodes=None,
     ref_episodes=None,
 ) -> Sets:
-    """The training set and the reference set, from tables or episodic data sets."""
+    """The training set and the reference set, from tables or episodic data sets; the reference
+    set's columns matched to the training set's by name."""
     from demoscrub.data.episodic import detect_format, read_episodic
 
     if not Path(train_path).exists():
         raise DemoscrubError(f"{train_path}: no such file or folder")
     fmt = detect_format(train_path)
-    if fmt == "table":
-        if obs_keys or action_key or train_mask or ref_mask:
-            raise DemoscrubError(
-                f"{train_path}: --obs-keys/--action-key/--*-mask apply to robomimic, LeRobot and "
-                "Minari data sets; for tables use --state-cols/--action-cols"
-            )
-        obs_keys, action_key = state_cols, action_cols
-    elif state_cols or action_cols:
-        raise DemoscrubError(
-            f"{train_path} is a {fmt} data set: use --obs-keys/--action-key, "
-            "not --state-cols/--action-cols"
-        )
+    obs_keys, action_key = _check_keys(
+        train_path, fmt, state_cols, action_cols, obs_keys, action_key, [train_mask, ref_mask]
+    )
     ref_source = ref_path or train_path
     if ref_path is None and ref_mask is None and ref_episodes is None:
         raise DemoscrubError(
@@ -131,20 +165,23 @@ def load_sets(
                 f"the training and reference selections share {shared.size} "
                 f"demonstrations (e.g. {shared[0]}); they must be disjoint"
             )
-    train.check_compatible(reference)
+    reference = train.check_compatible(reference)
     return Sets(train, reference, fmt, str(train_path))
 
 
 def write_decision(
     sets: Sets,
     kept_rows: np.ndarray,
+    staging: Staging,
     out: str | None,
     *,
     in_place: bool,
     mask_name: str,
     out_dataset: str | None,
 ) -> list[str]:
-    """Write the kept/removed episodes in the data set's own form; returns what was written."""
+    """Write the kept/removed episodes in the data set's own form through ``staging`` (robomimic
+    ``in_place`` replaces TRAIN itself, atomically, and must come last); returns what was
+    written."""
     from demoscrub.data import lerobot, minari, robomimic
 
     train = sets.train
@@ -153,29 +190,54 @@ def write_decision(
     removed = [e for e in _unique_in_order(episodes) if e not in set(kept)]
     written = []
     if sets.fmt == "robomimic":
-        target = robomimic.write_robomimic_mask(
+        robomimic.write_robomimic_mask(
             sets.train_path,
-            None if in_place else out,
+            None if in_place else staging.file(out),
             mask_name,
             [str(e) for e in kept],
             in_place=in_place,
         )
+        target = sets.train_path if in_place else out
         written.append(f"{target} (filter key mask/{mask_name}: {len(kept)} demos)")
     elif sets.fmt == "lerobot":
         if out and not removed:
             written.append(f"nothing to {out}: no episode to delete")
         elif out:
-            command = lerobot.write_lerobot_removal(sets.train_path, [int(e) for e in removed], out)
+            command = lerobot.write_lerobot_removal(
+                sets.train_path, [int(e) for e in removed], staging.file(out)
+            )
             written.append(f"{out} (episodes to delete; run: {command})")
         if out_dataset:
-            lerobot.write_lerobot_without(sets.train_path, [int(e) for e in removed], out_dataset)
+            lerobot.write_lerobot_without(
+                sets.train_path, [int(e) for e in removed], staging.folder(out_dataset)
+            )
             written.append(f"{out_dataset} (new data set without {len(removed)} episodes)")
     elif sets.fmt == "minari":
-        minari.write_kept_episodes(sets.train_path, [int(e) for e in kept], out)
+        minari.write_kept_episodes(sets.train_path, [int(e) for e in kept], staging.file(out))
         written.append(f"{out} (kept episode ids)")
     return written
 
 
 def _unique_in_order(values: np.ndarray) -> list:
-    _, first = np.unique(values, return_index=True)
-    return [values[i].item() if hasattr(values[i], "item") else values[i] for i in sorted(first)]
+    return [v.item() if hasattr(v, "item") else v for v in pd.unique(np.asarray(values))]
+
+
+#: The suffixes ``clean --out`` may have for each layout.
+OUT_SUFFIXES = {
+    "table": (".csv", ".parquet", ".pq", ".npz"),
+    "robomimic": (".hdf5", ".h5"),
+    "lerobot": (".json",),
+    "minari": (".json",),
+}
+
+
+def check_out_suffix(fmt: str, out: str | None) -> None:
+    """Refuse a ``clean --out`` whose suffix the layout's writer cannot write, before any work."""
+    if out is None:
+        return
+    suffix = Path(out).suffix.lower()
+    if suffix not in OUT_SUFFIXES[fmt]:
+        raise DemoscrubError(
+            f"--out {out}: a {fmt} result is written as {' or '.join(OUT_SUFFIXES[fmt])}, "
+            f"not {suffix or '(no suffix)'!r}"
+        )

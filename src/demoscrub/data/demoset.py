@@ -10,6 +10,23 @@ import pandas as pd
 from demoscrub.errors import DemoscrubError
 
 
+def show(value) -> str:
+    """A cell value as a user wrote it: ``nan``, ``1e+308`` or ``'abc'``, never
+    ``np.float64(nan)``."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def locate(row: int, lines: np.ndarray | None) -> str:
+    """Where a row is in its file: ``line L`` when the file lines are known, else ``row R``."""
+    return f"row {int(row)}" if lines is None else f"line {int(lines[row])}"
+
+
+def _names(names: list[str]) -> str:
+    return ", ".join(repr(n) for n in names) if names else "none"
+
+
 @dataclass
 class DemoSet:
     """Demonstrations z_n = (s_n, a_n), n = 1..N.
@@ -26,6 +43,9 @@ class DemoSet:
         Any other columns of the source file, kept so that written sets lose nothing.
     source
         Where the set was read from, for error messages.
+    lines
+        The line of the source file each demonstration was read from (text files), so that
+        messages name the line a user sees in an editor; without it they name the 0-based row.
     """
 
     states: np.ndarray
@@ -36,6 +56,7 @@ class DemoSet:
     episodes: np.ndarray | None = None
     extra: pd.DataFrame | None = None
     source: str = "<memory>"
+    lines: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.states = np.asarray(self.states, dtype=np.float64)
@@ -54,7 +75,7 @@ class DemoSet:
             self.state_names = [f"state.{i}" for i in range(self.states.shape[1])]
         if not self.action_names:
             self.action_names = [f"action.{i}" for i in range(self.actions.shape[1])]
-        for label, arr in (("ids", self.ids), ("episodes", self.episodes)):
+        for label, arr in (("ids", self.ids), ("episodes", self.episodes), ("lines", self.lines)):
             if arr is not None and len(arr) != len(self):
                 raise DemoscrubError(
                     f"{self.source}: {label} has {len(arr)} entries, expected {len(self)}"
@@ -64,11 +85,18 @@ class DemoSet:
             values, counts = np.unique(self.ids, return_counts=True)
             if (counts > 1).any():
                 dup = values[counts > 1][0]
-                row = int(np.flatnonzero(self.ids == dup)[1])
-                raise DemoscrubError(f"{self.source}: duplicate id {dup!r} (again at row {row})")
+                first, again = np.flatnonzero(self.ids == dup)[:2]
+                raise DemoscrubError(
+                    f"{self.source}: {self.where(again)}: duplicate id {show(dup)} (first at "
+                    f"{self.where(first)})"
+                )
         if self.episodes is not None:
             self.episodes = np.asarray(self.episodes)
         self.validate_finite()
+
+    def where(self, row: int) -> str:
+        """Where demonstration ``row`` is in the source: ``line L`` or ``row R`` (0-based)."""
+        return locate(row, self.lines)
 
     def __len__(self) -> int:
         return len(self.states)
@@ -88,8 +116,8 @@ class DemoSet:
             if bad.any():
                 row, col = np.argwhere(bad)[0]
                 raise DemoscrubError(
-                    f"{self.source}: row {row}, column {names[col]!r}: "
-                    f"{values[row, col]} is not a finite number"
+                    f"{self.source}: {self.where(row)}, column {names[col]!r}: "
+                    f"{show(values[row, col])} is not a finite number"
                 )
 
     def subset(self, rows: np.ndarray) -> DemoSet:
@@ -106,18 +134,41 @@ class DemoSet:
             episodes=None if self.episodes is None else self.episodes[rows],
             extra=None if self.extra is None else self.extra.iloc[rows].reset_index(drop=True),
             source=self.source,
+            lines=None if self.lines is None else self.lines[rows],
         )
 
-    def check_compatible(self, other: DemoSet) -> None:
-        """Raise unless ``other`` has the same state and action dimensions (e.g. Z_ref vs Z_tr)."""
-        for what, a, b in (
-            ("state", self.state_dim, other.state_dim),
-            ("action", self.action_dim, other.action_dim),
+    def aligned(self, state_names: list[str], action_names: list[str], contract: str) -> DemoSet:
+        """This set with its columns in the order of ``state_names`` and ``action_names``.
+
+        Columns are matched by name, never by position: a set holding other names is refused
+        with a message naming the missing and the extra ones (``contract`` says whose names they
+        are, e.g. the training set's).
+        """
+        for kind, ours, theirs in (
+            ("state", self.state_names, state_names),
+            ("action", self.action_names, action_names),
         ):
-            if a != b:
+            missing = [n for n in theirs if n not in ours]
+            extra = [n for n in ours if n not in theirs]
+            if missing or extra:
                 raise DemoscrubError(
-                    f"{other.source} has {b} {what} dimensions but {self.source} has {a}"
+                    f"{self.source}: its {kind} columns are not those of {contract}: "
+                    f"missing {_names(missing)}, extra {_names(extra)}"
                 )
+        if list(self.state_names) == list(state_names) and list(self.action_names) == list(
+            action_names
+        ):
+            return self
+        s = [self.state_names.index(n) for n in state_names]
+        a = [self.action_names.index(n) for n in action_names]
+        return DemoSet(
+            self.states[:, s], self.actions[:, a], list(state_names), list(action_names),
+            self.ids, self.episodes, self.extra, self.source, self.lines,
+        )
+
+    def check_compatible(self, other: DemoSet) -> DemoSet:
+        """``other`` (e.g. Z_ref for Z_tr) with its columns matched to these by name."""
+        return other.aligned(self.state_names, self.action_names, f"{self.source}")
 
     def to_frame(self) -> pd.DataFrame:
         """All columns as one table: id, episode, the states, the actions, then any extras."""

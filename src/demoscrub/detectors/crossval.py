@@ -81,7 +81,7 @@ def cv_residual(
     of the influence detectors are accepted and ignored."""
     if folds < 2:
         raise ValueError(f"folds must be at least 2, got {folds}")
-    train.check_compatible(reference)
+    reference = train.check_compatible(reference)
     start = time.perf_counter()
     fold = fold_assignment(train, folds, seed)
     n_folds = int(fold.max() + 1)

@@ -144,7 +144,7 @@ def refit_residual(
     training demonstrations the previous scores keep (warm start from theta_hat, the same ridge
     penalty and normalisation). ``policy`` is not modified. Options of the influence detectors
     are accepted and ignored."""
-    train.check_compatible(reference)
+    reference = train.check_compatible(reference)
     start = time.perf_counter()
     refit = refit_rounds(
         policy, train, reference, rounds=rounds, max_iter=max_iter, batch_size=batch_size,

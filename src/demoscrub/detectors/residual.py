@@ -83,7 +83,7 @@ def residual(
 ) -> InfluenceResult:
     """score_n = tau - L(z_n, theta_hat) (module docstring). The reference set is only checked for
     compatibility; options of the influence detectors are accepted and ignored."""
-    train.check_compatible(reference)
+    reference = train.check_compatible(reference)
     start = time.perf_counter()
     scores, tolerance = residual_scores(policy.module, train, batch_size=batch_size)
     diagnostics = {

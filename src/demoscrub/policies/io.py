@@ -73,15 +73,26 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         ) from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise DemoscrubError(f"{path}: not a demoscrub policy file")
-    config = dict(payload["config"])
-    module = make_policy(payload["name"], **config)
-    module.load_state_dict(payload["state_dict"])
+    try:
+        config = dict(payload["config"])
+        module = make_policy(payload["name"], **config)
+        module.load_state_dict(payload["state_dict"])
+        state_names = [str(n) for n in payload["state_names"]]
+        action_names = [str(n) for n in payload["action_names"]]
+        limits = payload["limiting_filter"]
+        limiting = None if limits is None else LimitingFilter.from_dict(limits)
+    except DemoscrubError as exc:
+        raise DemoscrubError(f"{path}: damaged policy file: {exc}") from exc
+    except KeyError as exc:
+        raise DemoscrubError(f"{path}: damaged policy file: it lacks its {exc}") from exc
+    except (TypeError, ValueError, RuntimeError) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise DemoscrubError(f"{path}: damaged policy file: {reason}") from exc
+    if len(state_names) != module.state_dim or len(action_names) != module.action_dim:
+        raise DemoscrubError(
+            f"{path}: damaged policy file: {len(state_names)} state and {len(action_names)} "
+            f"action names for a policy of {module.state_dim} states and {module.action_dim} "
+            "actions"
+        )
     module.eval()
-    limits = payload["limiting_filter"]
-    return TrainedPolicy(
-        module,
-        payload["state_names"],
-        payload["action_names"],
-        None if limits is None else LimitingFilter.from_dict(limits),
-        payload.get("info", {}),
-    )
+    return TrainedPolicy(module, state_names, action_names, limiting, payload.get("info", {}))
