@@ -176,7 +176,10 @@ def test_same_command_same_result(files):
         (lambda d: ["influence", d / "nostate.csv", d / "ref.csv"], "no state columns"),
         (lambda d: ["influence", d / "noaction.csv", d / "ref.csv"], "no action columns"),
         (lambda d: ["influence", d / "text.csv", d / "ref.csv"], "is not a number"),
-        (lambda d: ["influence", d / "nan.csv", d / "ref.csv"], "line 5, column 'state.0': nan is missing"),
+        (
+            lambda d: ["influence", d / "nan.csv", d / "ref.csv"],
+            "line 5, column 'state.0': nan is missing",
+        ),
         (lambda d: ["influence", d / "one.csv", d / "ref.csv"], "at least 2"),
         (lambda d: ["influence", d / "train.csv", d / "wide.csv"], "extra 'state.9'"),
         (lambda d: ["influence", d / "dup.csv", d / "ref.csv"], "duplicate id"),

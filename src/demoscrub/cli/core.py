@@ -18,7 +18,7 @@ from demoscrub.cli.sources import (
     load_sets,
     write_decision,
 )
-from demoscrub.data.checks import implausible_warning
+from demoscrub.data.checks import check_trainable, implausible_warning
 from demoscrub.data.demoset import DemoSet
 from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
@@ -143,7 +143,10 @@ def check_detector_options(detector: str) -> None:
         )
 
 
-def _warn_implausible(*sets: DemoSet) -> None:
+def _check_values(*sets: DemoSet) -> None:
+    """Refuse values too large to compute with; warn (one line per set) of implausible ones."""
+    for demos in sets:
+        check_trainable(demos)
     for demos in sets:
         warning = implausible_warning(demos)
         if warning:
@@ -263,7 +266,7 @@ def train(
         train_path, state_cols=state_cols, action_cols=action_cols, obs_keys=obs_keys,
         action_key=action_key, mask=mask, episodes=episodes,
     )
-    _warn_implausible(data)
+    _check_values(data)
     policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
     with all_or_nothing() as staging:
         save_policy(policy, staging.file(out))
@@ -377,7 +380,7 @@ def influence(
     if episodes_csv and data.episodes is None:
         raise DemoscrubError(f"{data.source}: --episodes-csv needs an 'episode' column")
     if rank == 0:
-        _warn_implausible(data, reference)
+        _check_values(data, reference)
     policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
     result = detect(
         detector,
@@ -615,7 +618,7 @@ def clean(
     group_by = None if group_by == "none" else group_by
     if group_by == "episode" and data.episodes is None:
         raise DemoscrubError(f"{data.source}: --group-by episode needs an 'episode' column")
-    _warn_implausible(data, reference)
+    _check_values(data, reference)
     policy, _ = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
     outcome = run_clean(
         data,
@@ -767,7 +770,7 @@ def evaluate(
         test_path, state_cols=state_cols, action_cols=action_cols, obs_keys=obs_keys,
         action_key=action_key, mask=mask, episodes=episodes,
     ).aligned(policy.state_names, policy.action_names, f"the policy {policy_path}")
-    _warn_implausible(test)
+    _check_values(test)
     predicted = policy.predict(test.states)
     if not np.isfinite(predicted).all():
         raise DemoscrubError(
