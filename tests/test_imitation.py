@@ -1,18 +1,27 @@
 """The imitation loop, over the real qi protocol against the simulated Nao on loopback: what the
 robot receives is inside its hardware limits, changes by at most max_delta per frame, goes to the
-eight arm joints, and comes between a wake-up and a rest; a lost robot stops the loop at once."""
+eight arm joints, and comes between a wake-up and a rest (also on Ctrl-C, SIGTERM and SIGHUP); a
+lost robot stops the loop at once."""
 
 import json
+import math
+import os
+import signal
+import subprocess
+import sys
 import time
 
+import click
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
 
-from demoscrub.cli.robot import imitate_command
+from demoscrub.cli.main import Terminated, take_termination_signals
+from demoscrub.cli.record import record
+from demoscrub.cli.robot import imitate_command, sim_nao_command
 from demoscrub.errors import DemoscrubError
-from demoscrub.imitation import imitate, plan_frame, robot_policy
+from demoscrub.imitation import STOP_SIGNALS, imitate, plan_frame, robot_policy
 from demoscrub.nao.bridge import NaoBridge, RobotConnectionError, require_qi
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, PAPER_LIMITS
 from demoscrub.nao.sim import STAND_INIT, SimulatedMotion, SimulatedRobot, serve
@@ -158,6 +167,58 @@ def test_ctrl_c_ends_the_run_and_the_robot_rests():
     assert robot.motion.getCommandLog()[-1]["method"] == "rest"
 
 
+@pytest.fixture
+def termination_signals():
+    """SIGTERM and SIGHUP raise Terminated in this process, as the command line makes them."""
+    previous = {signum: signal.getsignal(signum) for signum in (signal.SIGTERM, signal.SIGHUP)}
+    take_termination_signals()
+    yield
+    for signum, handler in previous.items():
+        signal.signal(signum, handler)
+
+
+class SignalledRobot(SimulatedRobot):
+    """The in-process simulated Nao; ``signum`` reaches this process once, as ``method`` begins
+    (``before``) or right after it returns."""
+
+    def __init__(self, method: str, signum: int, before: bool):
+        super().__init__(SimulatedMotion(realtime=False))
+        self.method, self.signum, self.before = method, signum, before
+
+    def _call(self, method, *args, blocking=False):
+        signalled = method == self.method
+        if signalled:
+            self.method = None
+        if signalled and self.before:
+            signal.raise_signal(self.signum)
+        result = super()._call(method, *args, blocking=blocking)
+        if signalled and not self.before:
+            signal.raise_signal(self.signum)
+        return result
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_just_after_wake_up_still_rests_the_robot(termination_signals, signum):
+    robot = SignalledRobot("wakeUp", signum, before=False)
+    result = imitate(wrist_heights([200, 210]), wave, robot)
+    assert isinstance(result.interruption, Terminated) and result.interruption.signum == signum
+    assert result.interrupted and (result.frames, result.commands) == (0, 0)
+    assert [e["method"] for e in robot.motion.getCommandLog()] == ["wakeUp", "rest"]
+    assert not robot.motion.robotIsWakeUp()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_a_signal_while_the_robot_rests_waits_until_it_has_rested(termination_signals, signum):
+    handlers = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    robot = SignalledRobot("rest", signum, before=True)
+    with pytest.raises(Terminated) as caught:
+        imitate(wrist_heights([200, 210]), wave, robot)
+    assert caught.value.signum == signum
+    assert robot.motion.getCommandLog()[-1]["method"] == "rest"
+    assert robot.motion.getStiffnesses("Body") == [0.0] * 8
+    assert {s: signal.getsignal(s) for s in STOP_SIGNALS} == handlers
+
+
 def test_a_policy_error_still_rests_the_robot():
     robot = SimulatedRobot(SimulatedMotion(realtime=False))
     with pytest.raises(DemoscrubError, match="shape"):
@@ -259,18 +320,138 @@ def test_the_command_reports_an_unreachable_robot(tmp_path):
     assert f"cannot reach a Nao at {url}" in str(result.exception)
 
 
-@pytest.mark.parametrize(
-    ("option", "message"),
-    [(["--render", "out.jpg"], ".png or .gif"), (["--speed", "2"], "--speed"),
-     (["--max-delta", "0"], "--max-delta")],
-)
-def test_the_command_refuses_bad_options_before_touching_the_robot(tmp_path, option, message):
+def test_the_command_refuses_a_render_format_before_touching_the_robot(tmp_path):
     write_policy(tmp_path / "policy.pt", STAND_INIT)
     result = CliRunner().invoke(imitate_command, [
-        "--policy", str(tmp_path / "policy.pt"), "x", "--robot", "tcp://127.0.0.1:1", *option,
+        "--policy", str(tmp_path / "policy.pt"), "x", "--robot", "tcp://127.0.0.1:1",
+        "--render", "out.jpg",
     ])
-    assert isinstance(result.exception, DemoscrubError) and message in str(result.exception)
+    assert isinstance(result.exception, DemoscrubError) and ".png or .gif" in str(result.exception)
     assert not isinstance(result.exception, RobotConnectionError)
+
+
+@pytest.mark.parametrize(
+    ("option", "value"), [("--speed", "0"), ("--speed", "1.5"), ("--max-delta", "0"),
+                          ("--min-confidence", "1.1"), ("--settle", "-1"), ("--timeout", "0")],
+)
+def test_out_of_range_options_are_usage_errors(tmp_path, option, value):
+    write_policy(tmp_path / "policy.pt", STAND_INIT)
+    result = CliRunner().invoke(imitate_command, [
+        "--policy", str(tmp_path / "policy.pt"), "x", "--robot", "tcp://127.0.0.1:1", option, value,
+    ])
+    assert result.exit_code == 2 and f"Invalid value for '{option}'" in result.output
+
+
+def _float_options():
+    for command in (imitate_command, sim_nao_command, record):
+        for param in command.params:
+            if isinstance(param.type, click.types.FloatParamType):
+                yield command, param.opts[0]
+
+
+FLOAT_OPTIONS = list(_float_options())
+
+
+def test_the_float_options_below_include_every_known_one():
+    assert {(command.name, option) for command, option in FLOAT_OPTIONS} >= {
+        ("imitate", "--speed"), ("imitate", "--max-delta"), ("imitate", "--min-confidence"),
+        ("imitate", "--settle"), ("imitate", "--timeout"), ("sim-nao", "--render-every"),
+        ("record", "--min-confidence"),
+    }
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+@pytest.mark.parametrize(("command", "option"), FLOAT_OPTIONS,
+                         ids=[f"{c.name} {o}" for c, o in FLOAT_OPTIONS])
+def test_every_float_option_refuses_nan_and_infinity(tmp_path, command, option, value):
+    write_policy(tmp_path / "policy.pt", STAND_INIT)
+    required = {
+        "imitate": ["--policy", str(tmp_path / "policy.pt"), "x", "--robot", "tcp://127.0.0.1:1"],
+        "sim-nao": ["--port", "0"],
+        "record": ["x", "--angles", "a.csv", "--out", str(tmp_path / "out.csv")],
+    }[command.name]
+    result = CliRunner().invoke(command, [*required, option, value])
+    assert result.exit_code == 2, result.output
+    assert f"Invalid value for '{option}': {value!r} is not a finite number" in result.output
+    assert not (tmp_path / "out.csv").exists()
+
+
+def test_a_non_finite_number_holds_an_openpose_frame_only_where_the_policy_reads_it(tmp_path):
+    clip = tmp_path / "clip"
+    write_openpose(clip, [ARMS_OUT] * 4)
+    files = sorted(clip.iterdir())
+
+    def put(path, index, value, spelling=None):
+        document = json.loads(path.read_text())
+        document["people"][0]["pose_keypoints_2d"][index] = value
+        text = json.dumps(document)
+        path.write_text(text if spelling is None else text.replace(*spelling))
+
+    # The right knee (BODY_25 10) as OpenPose's C++ writer spells NaN; no arm joint needs it.
+    put(files[1], 3 * 10, math.nan, ("NaN", "nan"))
+    # The left wrist's (7) confidence: the state needs it.
+    put(files[2], 3 * 7 + 2, math.nan)
+    # The neck's (1) x, infinite as C++ writes it: parsed, but not part of the state.
+    put(files[3], 3 * 1, -math.inf, ("-Infinity", "-inf"))
+    write_policy(tmp_path / "policy.pt", STAND_INIT)
+    result = CliRunner().invoke(imitate_command, [
+        "--policy", str(tmp_path / "policy.pt"), str(clip), "--robot", "sim", "--settle", "0",
+        "--quiet",
+    ])
+    assert result.exit_code == 0, result.output
+    assert "4 frames, 3 commands sent (0 adjusted by the safety layer), 1 held" in result.output
+    held = [line for line in result.output.splitlines() if line.startswith("held ")]
+    assert held == [
+        "held clip_000000000002: joints missing or below confidence 0.3: LWrist (not finite)"
+    ]
+
+
+@NEEDS_QI
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_and_sighup_rest_the_robot_and_exit_128_plus_the_signal(served, tmp_path, signum):
+    motion, _, url = served
+    clip = tmp_path / "clip"
+    write_openpose(clip, [ARMS_OUT] * 3)
+    # A fourth frame that never comes, like a stalled camera's: the run waits for it mid-way.
+    os.mkfifo(clip / "clip_000000000003_keypoints.json")
+    write_policy(tmp_path / "policy.pt", np.array([0.5, 0.3, 0.0, -0.5, 0.5, -0.3, 0.0, 0.5]))
+    run = subprocess.Popen(
+        [sys.executable, "-m", "demoscrub", "imitate", "--policy", str(tmp_path / "policy.pt"),
+         str(clip), "--robot", url, "--settle", "0", "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(sent_angles(motion)) < 3 and run.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert motion.robotIsWakeUp() and run.poll() is None
+        signalled = time.monotonic()
+        run.send_signal(signum)
+        while motion.robotIsWakeUp() and time.monotonic() < signalled + 30.0:
+            time.sleep(0.005)
+        rested = time.monotonic() - signalled
+        out, err = run.communicate(timeout=30.0)
+        exited = time.monotonic() - signalled
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    print(f"{signal.Signals(signum).name}: rested {rested:.3f} s, exited {exited:.2f} s after it")
+    assert run.returncode == 128 + signum
+    assert err.splitlines() == [
+        f"demoscrub: stopped by {signal.Signals(signum).name}; the robot rested"
+    ]
+    assert "3 frames, 3 commands sent" in out
+    assert [e["method"] for e in motion.getCommandLog()] == ["wakeUp"] + ["setAngles"] * 3 + [
+        "rest"]
+    client = require_qi().Session()
+    try:
+        client.connect(url)
+        almotion = client.service("ALMotion")
+        assert almotion.robotIsWakeUp() is False
+        assert almotion.getStiffnesses("Body") == [0.0] * 8
+    finally:
+        client.close()
 
 
 @pytest.fixture(scope="module")

@@ -1,14 +1,17 @@
 """The NAOqi bridge over the real qi protocol, against the simulated Nao served on loopback:
 plain floats on the wire, answers as arrays, and a RobotConnectionError (never a hang) when the
-robot is unreachable, stops answering or goes away."""
+robot is unreachable, is not NAOqi, stops answering or goes away."""
 
+import socket
 import sys
 import threading
 import time
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from demoscrub.cli.main import cli
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.bridge import NaoBridge, RobotConnectionError, normalize_url, require_qi
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES
@@ -113,6 +116,66 @@ def test_an_unreachable_port_fails_fast_with_a_clear_error():
     with pytest.raises(RobotConnectionError, match=f"cannot reach a Nao at {url}"):
         NaoBridge(url, timeout=2.0).connect()
     assert time.monotonic() - start < 1.0
+
+
+@pytest.fixture(params=["silent", "garbage", "hang-up"])
+def not_naoqi(request):
+    """A TCP server that accepts connections but is not NAOqi: it says nothing, answers with
+    HTTP, or closes at once. Yields its URL."""
+    server = socket.create_server(("127.0.0.1", 0))
+    accepted = []
+
+    def serve():
+        while True:
+            try:
+                connection, _ = server.accept()
+            except OSError:
+                return
+            accepted.append(connection)
+            if request.param == "garbage":
+                connection.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+            elif request.param == "hang-up":
+                connection.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    yield f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    server.close()
+    for connection in accepted:
+        connection.close()
+
+
+@NEEDS_QI
+def test_a_server_that_is_not_naoqi_is_reported_within_seconds_whatever_the_timeout(not_naoqi):
+    start = time.monotonic()
+    with pytest.raises(RobotConnectionError) as caught:
+        NaoBridge(not_naoqi, timeout=30.0).connect()
+    seconds = time.monotonic() - start
+    print(f"not NAOqi ({not_naoqi}): reported after {seconds:.2f} s")
+    assert seconds < 3.0
+    message = str(caught.value)
+    assert message.startswith(f"{not_naoqi} accepts connections but does not answer like NAOqi")
+    assert "\n" not in message
+
+
+@NEEDS_QI
+def test_imitate_reports_a_server_that_is_not_naoqi_in_one_line_within_seconds(
+    not_naoqi, tmp_path
+):
+    from test_imitation import ARMS_OUT, write_openpose, write_policy
+
+    write_openpose(tmp_path / "clip", [ARMS_OUT])
+    write_policy(tmp_path / "policy.pt", STAND_INIT)
+    start = time.monotonic()
+    result = CliRunner().invoke(cli, [
+        "imitate", "--policy", str(tmp_path / "policy.pt"), str(tmp_path / "clip"),
+        "--robot", not_naoqi, "--timeout", "30", "--quiet",
+    ])
+    seconds = time.monotonic() - start
+    print(f"imitate --timeout 30, not NAOqi: exit {result.exit_code} after {seconds:.2f} s")
+    assert seconds < 3.0 and result.exit_code == 2
+    [line] = result.stderr.splitlines()
+    assert line.startswith(
+        f"demoscrub: error: {not_naoqi} accepts connections but does not answer like NAOqi (")
 
 
 @NEEDS_QI

@@ -280,3 +280,27 @@ def test_sim_nao_serves_until_ctrl_c_and_keeps_pictures_of_the_posture(tmp_path)
     finally:
         server.kill()
         server.wait()
+
+
+@NEEDS_QI
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_sim_nao_stops_cleanly_on_sigterm_and_sighup(signum):
+    server = subprocess.Popen(
+        [sys.executable, "-m", "demoscrub", "sim-nao", "--port", "0"],
+        stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        url = re.search(r"serving ALMotion at (\S+);", server.stderr.readline())[1]
+        with NaoBridge(url, timeout=5.0) as robot:
+            robot.wake_up()
+        signalled = time.monotonic()
+        server.send_signal(signum)
+        assert server.wait(timeout=20.0) == 128 + signum
+        print(f"sim-nao: exited {time.monotonic() - signalled:.2f} s after "
+              f"{signal.Signals(signum).name}")
+        assert server.stderr.read().splitlines() == [
+            f"simulated Nao stopped by {signal.Signals(signum).name}"
+        ]
+    finally:
+        server.kill()
+        server.wait()

@@ -93,3 +93,29 @@ def test_frame_order_puts_numbers_in_numeric_order():
     names = ["f10.png", "f2.png", "f1.png", "g0.png", "f2b.png"]
     expected = ["f1.png", "f2.png", "f2b.png", "f10.png", "g0.png"]
     assert sorted(names, key=frame_order_key) == expected
+
+
+@pytest.mark.parametrize("confidence", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_confidence_is_never_confident_enough(confidence):
+    with pytest.raises(MissingJointsError) as caught:
+        to_state(_keypoints({"LWrist": confidence}), min_confidence=0.0)
+    assert str(caught.value) == (
+        "frame_7: joints missing or below confidence 0: LWrist (not finite)")
+    assert list(caught.value.joints) == ["LWrist"] and np.isnan(caught.value.joints["LWrist"])
+
+
+@pytest.mark.parametrize("position", [(np.inf, 51.0), (50.0, -np.inf), (np.nan, 51.0)])
+def test_a_non_finite_position_of_a_confident_joint_is_reported_as_not_finite(position):
+    with pytest.raises(MissingJointsError, match=r"confidence 0.3: LWrist \(not finite\)$"):
+        to_state(_keypoints(xy=dict(XY, LWrist=position)))
+
+
+def test_each_unusable_joint_is_reported_with_its_own_reason():
+    names = tuple(n for n in NAMES if n != "RShoulder")
+    confidence = {"LWrist": np.nan, "RElbow": 0.1}
+    kp = Keypoints(np.array([XY[n] for n in names]),
+                   np.array([confidence.get(n, 0.9) for n in names]), names, source="f")
+    with pytest.raises(MissingJointsError) as caught:
+        to_state(kp)
+    assert str(caught.value).endswith(
+        "RShoulder (not estimated), RElbow (0.10), LWrist (not finite)")

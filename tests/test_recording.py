@@ -1,5 +1,6 @@
 import json
 import shutil
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +8,8 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
+from demoscrub.cli import record as record_cli
+from demoscrub.cli.main import Terminated
 from demoscrub.cli.record import record
 from demoscrub.data.io import read_demoset
 from demoscrub.errors import DemoscrubError
@@ -260,3 +263,65 @@ def test_cli_runs_mediapipe_on_a_folder_of_photos(tmp_path):
     with MediaPipePose() as pose:
         expected = to_state(pose.estimate(photo), min_confidence=0.05)
     np.testing.assert_allclose(demos.states, [expected, expected], atol=1e-6)
+
+
+def test_a_frame_with_a_non_finite_arm_joint_is_skipped_with_its_reason(frames_dir, tmp_path):
+    broken = json.loads((frames_dir / f"{FRAME0}_keypoints.json").read_text())
+    broken["people"][0]["pose_keypoints_2d"][3 * 3 + 2] = float("nan")  # RElbow confidence
+    broken["people"][0]["pose_keypoints_2d"][3 * 10] = float("inf")  # RKnee x, never read
+    # As OpenPose's C++ writer spells them.
+    (frames_dir / "video_000000000004_keypoints.json").write_text(
+        json.dumps(broken).replace("NaN", "nan").replace("Infinity", "inf"))
+    labels = [FRAME0, "video_000000000003", "video_000000000004"]
+    csv = _angles_csv(tmp_path / "angles.csv", labels, ANGLES)
+    out = tmp_path / "demos.csv"
+    result = CliRunner().invoke(
+        record, [str(frames_dir), "--angles", str(csv), "--out", str(out), "--quiet"]
+    )
+    assert result.exit_code == 0, result.output
+    assert list(read_demoset(out).ids) == [FRAME0, "video_000000000003"]
+    assert ("skipped video_000000000004: joints missing or below confidence 0.3: "
+            "RElbow (not finite)") in result.output
+    assert "recorded 2 demonstrations from 5 frames (3 skipped)" in result.output
+
+
+def test_a_frame_with_a_non_finite_leg_joint_is_recorded(tmp_path):
+    folder = tmp_path / "clip"
+    folder.mkdir()
+    document = json.loads((BODY25 / f"{FRAME0}_keypoints.json").read_text())
+    document["people"][0]["pose_keypoints_2d"][3 * 11 + 2] = float("nan")  # RAnkle confidence
+    (folder / f"{FRAME0}_keypoints.json").write_text(json.dumps(document))
+    result = record_demonstrations(read_frames(folder), lambda position, label: ANGLES[0])
+    assert result.skipped == [] and list(result.demoset.ids) == [FRAME0]
+
+
+def read_frames(folder):
+    return ((kp.source, kp) for kp in read_openpose_folder(folder))
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_and_sighup_keep_what_was_recorded_and_exit_128_plus_the_signal(
+    monkeypatch, tmp_path, signum
+):
+    kp = read_openpose_file(BODY25 / f"{FRAME0}_keypoints.json")
+
+    class Live(list):
+        frame_count, continuous, gives_keypoints = None, True, True
+
+        def __iter__(self):
+            yield "a", kp
+            yield "b", kp
+            raise Terminated(signum)
+
+    monkeypatch.setattr(record_cli, "open_source", lambda source: Live())
+    csv = _angles_csv(tmp_path / "angles.csv", None, ANGLES[:2])
+    out = tmp_path / "demos.csv"
+    result = CliRunner().invoke(
+        record, ["webcam:0", "--angles", str(csv), "--out", str(out), "--quiet"]
+    )
+    assert result.exit_code == 128 + signum
+    assert list(read_demoset(out).ids) == ["a", "b"]
+    name = signal.Signals(signum).name
+    assert result.stderr.splitlines() == [
+        f"demoscrub: stopped by {name} after 2 frames; what was recorded is in {out}"
+    ]

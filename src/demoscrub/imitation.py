@@ -2,14 +2,18 @@
 
 :func:`plan_frame` is the decision for one frame, free of I/O; :func:`imitate` runs it frame by
 frame against a :class:`~demoscrub.nao.bridge.Robot` and handles the robot's stiffness: wake up
-before the first frame, rest after the last one, on Ctrl-C and on errors, except when the
-connection itself is gone (there is nothing left to rest then).
+before the first frame, rest after the last one, on Ctrl-C (and the SIGTERM and SIGHUP the command
+line raises like it) and on errors, except when the connection itself is gone (there is nothing
+left to rest then).
 """
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +31,8 @@ Policy = Callable[[np.ndarray], np.ndarray]
 SETTLE_TOLERANCE = 0.02
 #: Seconds between checks of the measured pose while settling.
 SETTLE_PERIOD = 0.02
+#: Signals that stop a run; while the robot rests they wait until it has.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass(frozen=True)
@@ -50,8 +56,9 @@ class ImitationResult:
         Frames processed and commands sent for them (a held frame sends none).
     seconds : float
         Wall time of the frame loop, pose estimation included, wake-up, settling and rest not.
-    interrupted : bool
-        True when Ctrl-C ended the run (the robot still rested).
+    interruption : KeyboardInterrupt or None
+        What ended the run early: Ctrl-C, or a SIGTERM or SIGHUP raised like it (the robot still
+        rested); None when the frames ran out.
     final_pose : ndarray [8]
         The robot's measured arm angles just before it rested.
     last_keypoints : Keypoints or None
@@ -61,9 +68,14 @@ class ImitationResult:
     frames: int
     commands: int
     seconds: float
-    interrupted: bool
+    interruption: KeyboardInterrupt | None
     final_pose: np.ndarray
     last_keypoints: Keypoints | None
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether Ctrl-C or a signal raised like it ended the run."""
+        return self.interruption is not None
 
     @property
     def frames_per_second(self) -> float:
@@ -162,7 +174,8 @@ def imitate(
     Parameters
     ----------
     frames
-        ``(label, keypoints)`` in order; a webcam's never ends, Ctrl-C stops it.
+        ``(label, keypoints)`` in order; a webcam's never ends, Ctrl-C stops it (the result then
+        says so, and the robot rests as after the last frame).
     policy
         States [N, 12] -> angles [N, 8], its limiting filter applied.
     robot
@@ -186,39 +199,66 @@ def imitate(
     fraction_max_speed = check_speed(fraction_max_speed)
     max_delta = check_max_delta(max_delta)
     count = commands = 0
-    interrupted = lost = False
+    seconds = 0.0
+    interruption, lost = None, False
     last_keypoints, last_proposed = None, None
-    robot.wake_up()
     try:
-        last_safe = robot.get_angles(JOINT_NAMES, use_sensors=True)
-        start = time.perf_counter()
         try:
-            for label, keypoints in frames:
-                proposed, decision = plan_frame(
-                    keypoints, policy, last_safe, max_delta, min_confidence
-                )
-                if decision.send:
-                    robot.set_angles(JOINT_NAMES, decision.angles, fraction_max_speed)
-                    last_safe, last_proposed = decision.angles, proposed
-                    commands += 1
-                count += 1
-                last_keypoints = keypoints
-                if on_frame is not None:
-                    on_frame(FrameOutcome(label, keypoints, proposed, decision))
-        except KeyboardInterrupt:
-            interrupted = True
-        seconds = time.perf_counter() - start
-        if last_proposed is not None and settle_seconds > 0 and not interrupted:
+            robot.wake_up()
+            last_safe = robot.get_angles(JOINT_NAMES, use_sensors=True)
+            start = time.perf_counter()
             try:
+                for label, keypoints in frames:
+                    proposed, decision = plan_frame(
+                        keypoints, policy, last_safe, max_delta, min_confidence
+                    )
+                    if decision.send:
+                        robot.set_angles(JOINT_NAMES, decision.angles, fraction_max_speed)
+                        last_safe, last_proposed = decision.angles, proposed
+                        commands += 1
+                    count += 1
+                    last_keypoints = keypoints
+                    if on_frame is not None:
+                        on_frame(FrameOutcome(label, keypoints, proposed, decision))
+            finally:
+                seconds = time.perf_counter() - start
+            if last_proposed is not None and settle_seconds > 0:
                 settle(robot, last_proposed, last_safe, fraction_max_speed, max_delta,
                        settle_seconds)
-            except KeyboardInterrupt:
-                interrupted = True
+        except KeyboardInterrupt as stop:
+            interruption = stop
         final_pose = robot.get_angles(JOINT_NAMES, use_sensors=True)
     except RobotConnectionError:
         lost = True
         raise
     finally:
         if not lost:
-            robot.rest()
-    return ImitationResult(count, commands, seconds, interrupted, final_pose, last_keypoints)
+            with signals_held():
+                robot.rest()
+    return ImitationResult(count, commands, seconds, interruption, final_pose, last_keypoints)
+
+
+@contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Hold :data:`STOP_SIGNALS` until the block ends, then deliver the first one that came.
+
+    Resting is what Ctrl-C, SIGTERM and SIGHUP are there to do: a second one must not cut it
+    short. Only the main thread can hold them; elsewhere the block runs unguarded.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came: list[int] = []
+    # A handler installed outside Python (getsignal gives None) could not be put back: left alone.
+    held = [signum for signum in STOP_SIGNALS if signal.getsignal(signum) is not None]
+    previous = {
+        signum: signal.signal(signum, lambda signum, _frame: came.append(signum))
+        for signum in held
+    }
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if came:
+            signal.raise_signal(came[0])

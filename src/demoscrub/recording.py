@@ -144,15 +144,21 @@ class Recording:
         (frame label, reason) of each frame left out.
     crowded
         Frames in which several people were seen (the most confident one was used).
-    interrupted
-        True when Ctrl-C ended the recording; what was recorded until then is kept.
+    interruption
+        What ended the recording early: Ctrl-C, or a SIGTERM or SIGHUP raised like it; what was
+        recorded until then is kept. None when the frames ran out.
     """
 
     demoset: DemoSet | None
     labels: list[str]
     skipped: list[tuple[str, str]]
     crowded: list[str]
-    interrupted: bool = False
+    interruption: KeyboardInterrupt | None = None
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether Ctrl-C or a signal raised like it ended the recording."""
+        return self.interruption is not None
 
 
 def record_demonstrations(
@@ -182,7 +188,7 @@ def record_demonstrations(
     skipped: list[tuple[str, str]] = []
     crowded: list[str] = []
     states, actions, ids = [], [], []
-    interrupted = False
+    interruption = None
     try:
         for position, (label, item) in enumerate(frames):
             labels.append(label)
@@ -210,8 +216,8 @@ def record_demonstrations(
                 continue
             actions.append(angles)
             ids.append(label)
-    except KeyboardInterrupt:
-        interrupted = True
+    except KeyboardInterrupt as stop:
+        interruption = stop
     demoset = None
     if ids:
         demoset = DemoSet(
@@ -223,4 +229,4 @@ def record_demonstrations(
             episodes=None if episode is None else np.array([episode] * len(ids)),
             source="recording",
         )
-    return Recording(demoset, labels, skipped, crowded, interrupted)
+    return Recording(demoset, labels, skipped, crowded, interruption)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import click
 
+from demoscrub.cli.options import Finite
 from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
 from demoscrub.perception.sources import Frame, open_source
@@ -32,13 +34,16 @@ def _advancing(frames: Iterable[Frame], bar: Bar) -> Iterator[Frame]:
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Demonstration set to write (.csv, .parquet or .npz).")
 @click.option("--episode", default=None, help="Episode label for every recorded demonstration.")
-@click.option("--min-confidence", default=0.3, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--min-confidence", default=0.3, show_default=True, type=Finite(0, 1),
               help="Joints below this confidence count as missing.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def record(source, angles_path, robot_url, out, episode, min_confidence, quiet):
     """Record demonstrations: key joints of each frame of SOURCE (an image, a folder of images or
     OpenPose JSON files, a video, or webcam:N) paired with the angles a human taught for it.
-    Ctrl-C ends a live recording and keeps what was recorded."""
+    Ctrl-C ends a live recording and keeps what was recorded; so do SIGTERM and SIGHUP, after
+    which the exit status is 128 + the signal's number."""
+    from demoscrub.cli.main import Terminated  # main imports this module: only once it runs
+
     if (angles_path is None) == (robot_url is None):
         raise DemoscrubError("give exactly one of --angles FILE or --robot URL")
     frames = open_source(source)
@@ -58,7 +63,8 @@ def record(source, angles_path, robot_url, out, episode, min_confidence, quiet):
         result = record_demonstrations(
             _advancing(frames, bar), angles_for, estimate, episode, min_confidence
         )
-    if result.interrupted:
+    terminated = isinstance(result.interruption, Terminated)
+    if result.interrupted and not terminated:
         click.echo(f"stopped by Ctrl-C after {len(result.labels)} frames", err=True)
     for _, reason in result.skipped[:LISTED_SKIPS]:
         click.echo(f"skipped {reason}", err=True)
@@ -77,13 +83,22 @@ def record(source, angles_path, robot_url, out, episode, min_confidence, quiet):
                 f"{len(unused)} rows of {table.source} matched no frame (first: {unused[0]})",
                 err=True,
             )
+    if result.demoset is not None:
+        write_demoset(result.demoset, out)
+        click.echo(
+            f"recorded {len(result.demoset)} demonstrations from {len(result.labels)} frames "
+            f"({len(result.skipped)} skipped) -> {out}"
+        )
+    if terminated:
+        kept = f"{out} not written" if result.demoset is None else f"what was recorded is in {out}"
+        click.echo(
+            f"demoscrub: stopped by {result.interruption} after {len(result.labels)} frames; "
+            f"{kept}",
+            err=True,
+        )
+        sys.exit(128 + result.interruption.signum)
     if result.demoset is None:
         raise DemoscrubError(
             f"{source}: no frame could be recorded ({len(result.labels)} frames, "
             f"{len(result.skipped)} skipped)"
         )
-    write_demoset(result.demoset, out)
-    click.echo(
-        f"recorded {len(result.demoset)} demonstrations from {len(result.labels)} frames "
-        f"({len(result.skipped)} skipped) -> {out}"
-    )

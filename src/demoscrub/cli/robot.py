@@ -15,10 +15,10 @@ from pathlib import Path
 import click
 
 from demoscrub.atomic import atomic_path
+from demoscrub.cli.options import Finite
 from demoscrub.errors import DemoscrubError
-from demoscrub.imitation import FrameOutcome, imitate, robot_policy
+from demoscrub.imitation import STOP_SIGNALS, FrameOutcome, imitate, robot_policy
 from demoscrub.nao.bridge import NaoBridge
-from demoscrub.nao.safety import check_max_delta, check_speed
 from demoscrub.nao.sim import SimulatedMotion, SimulatedRobot, posture_changes, serve
 from demoscrub.perception.keypoints import Keypoints
 from demoscrub.perception.sources import Frame, open_source
@@ -43,30 +43,29 @@ def _keypoints(
 @click.argument("source")
 @click.option("--robot", "robot_url", required=True,
               help="NAOqi address (tcp://HOST:9559, or HOST), or 'sim' for a simulated Nao here.")
-@click.option("--speed", default=0.2, show_default=True, type=float,
+@click.option("--speed", default=0.2, show_default=True, type=Finite(0, 1, min_open=True),
               help="fractionMaxSpeed of every command, in (0, 1].")
-@click.option("--max-delta", default=0.3, show_default=True, type=float,
+@click.option("--max-delta", default=0.3, show_default=True, type=Finite(min=0, min_open=True),
               help="Largest change of any joint from one frame to the next (rad).")
-@click.option("--min-confidence", default=0.3, show_default=True, type=click.FloatRange(0, 1),
+@click.option("--min-confidence", default=0.3, show_default=True, type=Finite(0, 1),
               help="Joints below this confidence count as missing (the frame is held).")
-@click.option("--settle", default=3.0, show_default=True, type=click.FloatRange(min=0),
+@click.option("--settle", default=3.0, show_default=True, type=Finite(min=0),
               help="Seconds allowed after the last frame to reach its pose (a photo is one frame).")
 @click.option("--render", "render_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Picture of the run: .png (last frame beside the robot's final posture) or "
                    ".gif (every frame beside its command).")
-@click.option("--timeout", default=5.0, show_default=True,
-              type=click.FloatRange(min=0, min_open=True),
+@click.option("--timeout", default=5.0, show_default=True, type=Finite(min=0, min_open=True),
               help="Seconds to wait for the robot to connect and to answer each call.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confidence, settle,
                     render_path, timeout, quiet):
     """Imitate the performer in SOURCE (an image, a folder of images or OpenPose JSON files, a
     video, or webcam:N) with a Nao: key joints -> policy -> limiting filter -> safety -> robot,
-    frame by frame. The robot wakes up first and rests at the end, also on Ctrl-C."""
+    frame by frame. The robot wakes up first and rests at the end, also on Ctrl-C, SIGTERM and
+    SIGHUP (after those two the exit status is 128 + the signal's number)."""
+    from demoscrub.cli.main import Terminated  # main imports this module: only once it runs
     from demoscrub.policies.io import load_policy
 
-    check_speed(speed)
-    check_max_delta(max_delta)
     if render_path is not None and render_path.suffix.lower() not in RENDER_SUFFIXES:
         raise DemoscrubError(f"--render {render_path}: expected a .png or .gif file")
     trained = load_policy(policy_path)
@@ -109,7 +108,8 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
         )
     if len(held) > LISTED_HOLDS:
         click.echo(f"... and {len(held) - LISTED_HOLDS} more frames held", err=True)
-    if result.interrupted:
+    terminated = isinstance(result.interruption, Terminated)
+    if result.interrupted and not terminated:
         click.echo("stopped by Ctrl-C; the robot rested", err=True)
     if render_path is not None:
         from demoscrub.nao import render
@@ -128,6 +128,9 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
         f"{result.frames} frames, {result.commands} commands sent ({adjusted} adjusted by the "
         f"safety layer), {len(held)} held; {result.frames_per_second:.1f} frames per second"
     )
+    if terminated:
+        click.echo(f"demoscrub: stopped by {result.interruption}; the robot rested", err=True)
+        sys.exit(128 + result.interruption.signum)
 
 
 @click.command("sim-nao")
@@ -139,18 +142,22 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
               help="Write DIR/posture_NNNNNN.png whenever the posture changes; DIR/posture.png "
                    "is always the latest.")
 @click.option("--render-every", default=0.5, show_default=True,
-              type=click.FloatRange(min=0, min_open=True),
+              type=Finite(min=0, min_open=True),
               help="Seconds between checks of the posture for --render-dir.")
 def sim_nao_command(port, host, render_dir, render_every):
-    """Serve a simulated Nao (ALMotion over qi, like NAOqi on a robot) until Ctrl-C."""
+    """Serve a simulated Nao (ALMotion over qi, like NAOqi on a robot) until Ctrl-C (exit status
+    0), SIGTERM or SIGHUP (128 + the signal's number)."""
+    from demoscrub.cli.main import Terminated  # main imports this module: only once it runs
+
     # A shell starts background jobs with SIGINT ignored, and Python then never raises
     # KeyboardInterrupt: take Ctrl-C (and the SIGINT a supervisor sends) back explicitly.
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     motion = SimulatedMotion()
     session, url = serve(port, host, motion)
-    click.echo(f"simulated Nao serving ALMotion at {url}; Ctrl-C stops it", err=True)
+    status = 0
     try:
+        click.echo(f"simulated Nao serving ALMotion at {url}; Ctrl-C stops it", err=True)
         if render_dir is None:
             while True:
                 time.sleep(3600)
@@ -161,26 +168,33 @@ def sim_nao_command(port, host, render_dir, render_every):
             write_png(snapshot, pose, title=f"simulated Nao at {seconds:.1f} s")
             with atomic_path(render_dir / "posture.png") as latest:
                 shutil.copyfile(snapshot, latest)
-    except KeyboardInterrupt:
-        click.echo("simulated Nao stopped", err=True)
+    except KeyboardInterrupt as stop:
+        if isinstance(stop, Terminated):
+            status = 128 + stop.signum
+            click.echo(f"simulated Nao stopped by {stop}", err=True)
+        else:
+            click.echo("simulated Nao stopped", err=True)
     finally:
+        # Stopping already: a second signal must neither skip the close nor print a traceback.
         # Closing waits for libqi's threads; on a loaded machine that was seen to take over 20 s,
         # so the process leaves after SESSION_CLOSE_SECONDS whether or not the close returned.
-        watchdog = threading.Timer(SESSION_CLOSE_SECONDS, _leave)
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
+        watchdog = threading.Timer(SESSION_CLOSE_SECONDS, _leave, args=(status,))
         watchdog.daemon = True
         watchdog.start()
         session.close()
-    _leave()
+    _leave(status)
 
 
-#: The longest sim-nao waits for its qi session to close at Ctrl-C.
+#: The longest sim-nao waits for its qi session to close once stopped.
 SESSION_CLOSE_SECONDS = 3.0
 
 
-def _leave() -> None:
-    """Exit now. libqi's worker threads can still be inside Python while the interpreter
-    finalises, which aborts the process; nothing is left to clean up once the session is closed
-    (or given up on), so the interpreter's shutdown is skipped."""
+def _leave(status: int) -> None:
+    """Exit now with ``status``. libqi's worker threads can still be inside Python while the
+    interpreter finalises, which aborts the process; nothing is left to clean up once the session
+    is closed (or given up on), so the interpreter's shutdown is skipped."""
     sys.stdout.flush()
     sys.stderr.flush()
-    os._exit(0)
+    os._exit(status)

@@ -8,7 +8,9 @@ everything is converted to plain Python floats and strings here, at the boundary
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
+import socket
+import time
+from collections.abc import Callable, Sequence
 from types import ModuleType
 
 import numpy as np
@@ -16,6 +18,12 @@ import numpy as np
 from demoscrub.errors import DemoscrubError
 
 DEFAULT_PORT = 9559
+
+#: Seconds allowed for NAOqi's handshake once the TCP connection stands, plus
+#: HANDSHAKE_ROUND_TRIPS times what the TCP connection took (a slow link's round trip). NAOqi
+#: answers in milliseconds; a server that accepts connections but does not speak qi never does.
+HANDSHAKE_SECONDS = 1.5
+HANDSHAKE_ROUND_TRIPS = 4
 
 # Messages libqi gives when the peer or its service went away, as opposed to a refused command.
 _CONNECTION_LOST = (
@@ -52,6 +60,15 @@ def normalize_url(url: str) -> str:
     if ":" not in rest:
         rest = f"{rest}:{DEFAULT_PORT}"
     return f"{scheme}://{rest}"
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    """Host and port of a URL completed by :func:`normalize_url` (IPv6 hosts in brackets)."""
+    host, port = url.split("://", 1)[1].rsplit(":", 1)
+    try:
+        return host.strip("[]"), int(port)
+    except ValueError as err:
+        raise DemoscrubError(f"robot URL {url!r}: the port {port!r} is not a number") from err
 
 
 def _floats(values: Sequence[float] | np.ndarray | float) -> list[float] | float:
@@ -117,7 +134,9 @@ class NaoBridge(Robot):
     url : str
         ``tcp://HOST:PORT`` of NAOqi (``HOST`` alone means port 9559).
     timeout : float
-        Seconds to wait for the connection and for each non-blocking call.
+        Seconds to wait for the TCP connection, for ALMotion to be found and for each
+        non-blocking call (NAOqi's handshake gets at most :data:`HANDSHAKE_SECONDS` and a few
+        round trips of it).
     motion_timeout : float
         Seconds to wait for calls that block until a motion ends (``wakeUp``, ``rest``).
     """
@@ -132,23 +151,50 @@ class NaoBridge(Robot):
         self._motion = None
 
     def connect(self) -> NaoBridge:
-        """Open the session and find ALMotion, or raise :class:`RobotConnectionError`."""
+        """Open the session and find ALMotion, or raise :class:`RobotConnectionError`.
+
+        The TCP connection may take up to ``timeout``; NAOqi's handshake after it gets
+        :data:`HANDSHAKE_SECONDS` (and a few round trips), so a port where something other than
+        NAOqi listens is reported within seconds, not after the whole timeout.
+        """
         qi = require_qi()
+        round_trip = self._reach()
+        handshake = min(self.timeout, HANDSHAKE_SECONDS + HANDSHAKE_ROUND_TRIPS * round_trip)
         session = qi.Session()
         try:
-            session.connect(self.url, _async=True).value(self._ms(self.timeout))
-            self._motion = session.service("ALMotion", _async=True).value(self._ms(self.timeout))
-        except RuntimeError as err:
+            _wait(session.connect(self.url, _async=True), handshake, self._not_naoqi)
+            self._motion = _wait(
+                session.service("ALMotion", _async=True), self.timeout, self._unreachable
+            )
+        except BaseException:
             session.close()
-            message = _first_line(err)
-            if "timeout" in message.lower():
-                message = f"no answer within {self.timeout:g} s"
-            raise RobotConnectionError(
-                f"cannot reach a Nao at {self.url} ({message}); is the robot on and NAOqi "
-                "listening? ('demoscrub sim-nao' serves a simulated one)"
-            ) from err
+            raise
         self._session = session
         return self
+
+    def _reach(self) -> float:
+        """Open (and close) a plain TCP connection to the robot; returns the seconds it took."""
+        host, port = _host_port(self.url)
+        start = time.monotonic()
+        try:
+            with socket.create_connection((host, port), timeout=self.timeout):
+                return time.monotonic() - start
+        except TimeoutError as err:
+            raise self._unreachable(f"no answer within {self.timeout:g} s") from err
+        except OSError as err:
+            raise self._unreachable(err.strerror or type(err).__name__) from err
+
+    def _not_naoqi(self, why: str) -> RobotConnectionError:
+        return RobotConnectionError(
+            f"{self.url} accepts connections but does not answer like NAOqi ({why}); is this the "
+            f"robot's NAOqi port (default {DEFAULT_PORT})?"
+        )
+
+    def _unreachable(self, why: str) -> RobotConnectionError:
+        return RobotConnectionError(
+            f"cannot reach a Nao at {self.url} ({why}); is the robot on and NAOqi listening? "
+            "('demoscrub sim-nao' serves a simulated one)"
+        )
 
     def close(self) -> None:
         """Close the session; safe to call twice or after the connection dropped."""
@@ -180,6 +226,17 @@ class NaoBridge(Robot):
     @staticmethod
     def _ms(seconds: float) -> int:
         return max(1, round(seconds * 1000))
+
+
+def _wait(future, seconds: float, failure: Callable[[str], RobotConnectionError]):
+    """The value of a qi ``future`` within ``seconds``, or ``failure(why)`` raised."""
+    try:
+        return future.value(NaoBridge._ms(seconds))
+    except RuntimeError as err:
+        why = _first_line(err)
+        if "timeout" in why.lower():
+            why = f"no answer within {round(seconds, 1):g} s"
+        raise failure(why) from err
 
 
 def _first_line(err: BaseException) -> str:

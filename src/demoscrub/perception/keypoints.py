@@ -29,7 +29,8 @@ class MissingJointsError(DemoscrubError):
     Attributes
     ----------
     joints
-        Joint name -> its confidence (``nan`` when the estimator does not give that joint).
+        Joint name -> its confidence (``nan`` when the estimator does not give that joint or gave
+        numbers for it that are not finite).
     """
 
     def __init__(self, message: str, joints: dict[str, float]) -> None:
@@ -46,7 +47,8 @@ class Keypoints:
     xy
         Pixel coordinates [J, 2] (x to the right, y down); ``nan`` where a joint was not detected.
     confidence
-        Per-joint confidence [J] in [0, 1]; 0 where a joint was not detected.
+        Per-joint confidence [J] in [0, 1]; 0 where a joint was not detected; ``nan`` where the
+        estimator's numbers for it (position or confidence) were not finite.
     names
         Joint names [J] (see :data:`ARM_JOINTS` and :data:`TORSO_JOINTS`).
     image_size
@@ -91,27 +93,32 @@ def to_state(kp: Keypoints, min_confidence: float = 0.3) -> np.ndarray:
     Raises
     ------
     MissingJointsError
-        Naming every arm joint that is absent, not finite, or below ``min_confidence``; a state
-        is never filled in with zeros or guesses.
+        Naming every arm joint that is absent, not finite (NaN or infinite position or
+        confidence), or below ``min_confidence``; a state is never filled in with zeros or guesses.
     """
     if kp.people == 0:
         raise MissingJointsError(f"{kp.source}: no person detected", dict.fromkeys(ARM_JOINTS, 0.0))
     state = np.empty(2 * len(ARM_JOINTS))
     missing: dict[str, float] = {}
+    listed: list[str] = []
     for i, name in enumerate(ARM_JOINTS):
         xy, confidence = kp.joint(name)
         if name not in kp.names:
-            missing[name] = float("nan")
-        elif not (confidence >= min_confidence and np.isfinite(xy).all()):
-            missing[name] = confidence
-        state[2 * i : 2 * i + 2] = xy
+            missing[name], why = float("nan"), "not estimated"
+        elif not np.isfinite(confidence) or (
+            confidence >= min_confidence and not np.isfinite(xy).all()
+        ):
+            missing[name], why = float("nan"), "not finite"
+        elif confidence < min_confidence:
+            missing[name], why = confidence, f"{confidence:.2f}"
+        else:
+            state[2 * i : 2 * i + 2] = xy
+            continue
+        listed.append(f"{name} ({why})")
     if missing:
-        listed = ", ".join(
-            f"{name} (not estimated)" if np.isnan(c) else f"{name} ({c:.2f})"
-            for name, c in missing.items()
-        )
         raise MissingJointsError(
-            f"{kp.source}: joints missing or below confidence {min_confidence:g}: {listed}",
+            f"{kp.source}: joints missing or below confidence {min_confidence:g}: "
+            f"{', '.join(listed)}",
             missing,
         )
     return state

@@ -4,6 +4,10 @@ Layout: ``{"version": 1.3, "people": [{"person_id": [-1], "pose_keypoints_2d": [
 The body model is told apart by the number of keypoints (BODY_25 or COCO-18). Coordinates are
 taken as pixels, OpenPose's default; files written with ``--keypoint_scale`` other than 0 are not
 told apart and would give states in other units.
+
+A number that is not finite (NaN or infinite, however spelled: OpenPose's C++ writer gives ``nan``
+and ``inf``, Python's ``NaN`` and ``Infinity``, an edited file ``null``) makes only its own joint
+unusable, and only when demoscrub reads that joint: a frame is never refused for it.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -46,21 +51,21 @@ def _person_joints(flat: object, source: str) -> tuple[np.ndarray, np.ndarray]:
         values = np.asarray(flat, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise DemoscrubError(f"{source}: pose_keypoints_2d holds non-numbers") from exc
-    if not np.isfinite(values).all():
-        raise DemoscrubError(f"{source}: pose_keypoints_2d holds missing or infinite values")
-    count = len(values) // 3
-    if values.ndim != 1 or len(values) % 3 or count not in BODY_MODELS:
+    count = values.size // 3
+    if values.ndim != 1 or values.size % 3 or count not in BODY_MODELS:
         raise DemoscrubError(
-            f"{source}: pose_keypoints_2d has {len(values)} numbers; expected 3 x 25 (BODY_25) "
+            f"{source}: pose_keypoints_2d has {values.size} numbers; expected 3 x 25 (BODY_25) "
             "or 3 x 18 (COCO-18)"
         )
     index = BODY_MODELS[count][1]
     triples = values.reshape(count, 3)[[index[name] for name in JOINTS]]
     xy, confidence = triples[:, :2].copy(), triples[:, 2].copy()
     # OpenPose writes an undetected joint as 0, 0, 0: (0, 0) is no position.
-    undetected = confidence <= 0
-    xy[undetected] = np.nan
+    broken = ~np.isfinite(triples).all(axis=1)
+    undetected = (confidence <= 0) & ~broken
+    xy[undetected | broken] = np.nan
     confidence[undetected] = 0.0
+    confidence[broken] = np.nan
     return xy, confidence
 
 
@@ -68,7 +73,7 @@ def _prominence(xy: np.ndarray, confidence: np.ndarray) -> tuple[float, float]:
     """Rank people by summed joint confidence, then by the area their detected joints span."""
     seen = xy[confidence > 0]
     area = float(np.prod(np.ptp(seen, axis=0))) if len(seen) > 1 else 0.0
-    return float(confidence.sum()), area
+    return float(np.nansum(confidence)), area
 
 
 def parse_openpose(document: object, source: str = "<memory>") -> Keypoints:
@@ -94,6 +99,27 @@ def parse_openpose(document: object, source: str = "<memory>") -> Keypoints:
     return Keypoints(xy, confidence, JOINTS, source=source, people=len(candidates))
 
 
+# nan, -nan, inf, -inf, infinity as bare words (C++ streams write them so), not inside a string.
+_BARE_NON_FINITE = re.compile(r'(?<![\w."])(-?)(nan|inf(?:inity)?)(?![\w."])', re.IGNORECASE)
+
+
+def _json_with_bare_non_finite(text: str) -> object:
+    """``json.loads``, also accepting the NaN and infinity that OpenPose's C++ writer spells as
+    bare ``nan``/``inf`` (JSON has no such words; Python's own ``NaN``/``Infinity`` it accepts)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        repaired = _BARE_NON_FINITE.sub(
+            lambda m: "NaN" if m[2].lower() == "nan" else f"{m[1]}Infinity", text
+        )
+        if repaired == text:
+            raise
+        try:
+            return json.loads(repaired)
+        except json.JSONDecodeError:
+            raise exc from None
+
+
 def frame_label(path: Path) -> str:
     """The frame's name: the file name without ``_keypoints.json`` (or ``.json``)."""
     name = path.name
@@ -104,7 +130,7 @@ def read_openpose_file(path: str | os.PathLike) -> Keypoints:
     """Keypoints from one OpenPose JSON file; ``source`` is its frame label."""
     path = Path(path)
     try:
-        document = json.loads(path.read_text())
+        document = _json_with_bare_non_finite(path.read_text())
     except FileNotFoundError as exc:
         raise DemoscrubError(f"{path}: no such file") from exc
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
