@@ -53,10 +53,10 @@ def test_influence_writes_one_row_per_demonstration(files):
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output)
     frame = pd.read_csv(d / "inf.csv")
-    assert list(frame.columns) == ["row", "id", "episode", "influence", "negative"]
+    assert list(frame.columns) == ["row", "id", "episode", "score", "negative"]
     assert len(frame) == 200
     assert summary["n_negative"] == int(frame["negative"].sum())
-    assert (frame["negative"] == (frame["influence"] < 0)).all()
+    assert (frame["negative"] == (frame["score"] < 0)).all()
     assert summary["diagnostics"]["solver"] == "direct"
 
 
@@ -68,7 +68,7 @@ def test_default_detector_ranks_the_misleading_first(files):
     assert json.loads(result.output)["detector"] == "cv-residual"
     # 20 misleading of 200, an MLP that can memorise them: the paper's influence ranks 12 of them
     # among the 20 worst, the in-sample refit-residual 10.
-    worst = pd.read_csv(d / "scores.csv").nsmallest(len(bad), "influence")["row"]
+    worst = pd.read_csv(d / "scores.csv").nsmallest(len(bad), "score")["row"]
     assert np.isin(worst, bad).mean() >= 0.85
 
 
@@ -79,8 +79,8 @@ def test_influence_options_are_refused_with_a_detector_that_ignores_them(files):
                  "--out", d / "o.csv", "-q")
     assert result.exit_code == 2
     assert result.output.strip().splitlines() == [
-        "demoscrub: error: --solver, --damping apply to --detector paper only; "
-        "--detector residual does not use them"
+        "demoscrub: error: detector 'residual' has no option 'solver'; its options are "
+        "batch_size"
     ]
     assert not (d / "o.csv").exists()
 
@@ -108,7 +108,7 @@ def test_clean_removes_the_misleading_and_leaves_the_input_alone(files):
     removed = pd.read_csv(d / "removed.csv")
     assert len(improved) + len(removed) == 200
     assert removed["order"].tolist() == list(range(1, len(removed) + 1))
-    assert removed["influence"].is_monotonic_increasing
+    assert removed["score"].is_monotonic_increasing
     assert np.isin(bad, removed["row"]).mean() > 0.8
     assert digest(d / "train.csv") == before
 

@@ -10,7 +10,7 @@ from test_detectors_residual import least_squares_losses
 
 from demoscrub.benchmark.detection import detection_quality
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.crossval import cv_residual, fold_assignment
+from demoscrub.detectors.crossval import CrossvalOptions, cv_residual, fold_assignment
 from demoscrub.detectors.refit import refit_residual, trimmed_rows
 from demoscrub.detectors.residual import outlier_tolerance
 from demoscrub.errors import DemoscrubError
@@ -41,7 +41,7 @@ def test_folds_without_episodes_are_rows_and_one_episode_is_refused():
 def test_linear_scores_are_held_out_least_squares():
     train, ref, _ = make_sets(seed=6)
     policy, _ = fit_policy(train, "linear")
-    kept = trimmed_rows(refit_residual(policy, train, ref).influence)
+    kept = trimmed_rows(refit_residual(policy, train, ref).score)
     fold = fold_assignment(train, 5, seed=2)
     losses = np.empty(len(train))
     for f in range(5):
@@ -54,7 +54,7 @@ def test_linear_scores_are_held_out_least_squares():
         )
     tau = outlier_tolerance(losses[kept], train.action_dim)
     result = cv_residual(policy, train, ref, seed=2)
-    np.testing.assert_allclose(result.influence, tau - losses, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(result.score, tau - losses, rtol=1e-7, atol=1e-10)
     assert result.diagnostics["n_trimmed"] == int((~kept).sum())
 
 
@@ -64,8 +64,8 @@ def test_finds_what_a_memorising_policy_fits():
     train, ref, bad = make_sets(n_train=200, n_ref=80, bad_frac=0.1, seed=2)
     misleading = np.isin(np.arange(len(train)), bad)
     policy, _ = fit_policy(train, "mlp")
-    in_sample = detection_quality(refit_residual(policy, train, ref).influence, misleading)
-    held_out = detection_quality(cv_residual(policy, train, ref).influence, misleading)
+    in_sample = detection_quality(refit_residual(policy, train, ref).score, misleading)
+    held_out = detection_quality(cv_residual(policy, train, ref).score, misleading)
     assert held_out["auroc"] >= 0.97
     assert held_out["auroc"] > in_sample["auroc"] + 0.03
 
@@ -74,8 +74,8 @@ def test_deterministic_and_the_policy_is_left_unchanged():
     train, ref, _ = make_sets(n_train=100, n_ref=30, seed=5)
     policy, _ = fit_policy(train, "mlp", hidden=(4,), max_iter=30)
     theta = torch.cat([p.detach().clone().reshape(-1) for p in policy.module.parameters()])
-    one = cv_residual(policy, train, ref, max_iter=20, seed=1, solver="cg").influence
-    two = cv_residual(policy, train, ref, max_iter=20, seed=1).influence
+    one = cv_residual(policy, train, ref, CrossvalOptions(max_iter=20), seed=1).score
+    two = cv_residual(policy, train, ref, CrossvalOptions(max_iter=20), seed=1).score
     np.testing.assert_array_equal(one, two)
     after = torch.cat([p.detach().reshape(-1) for p in policy.module.parameters()])
     assert torch.equal(theta, after)

@@ -11,8 +11,6 @@ from demoscrub.errors import DemoscrubError
 from demoscrub.handling import negative_proportion
 from demoscrub.pipeline import clean, fit_policy
 
-INFLUENCE_OPTIONS = {"quiet": True, "curvature": "hessian", "solver": "auto", "batch_size": 64}
-
 
 @pytest.fixture(scope="module")
 def misled():
@@ -24,20 +22,35 @@ def misled():
 @pytest.mark.parametrize("name", list(DETECTORS))
 def test_bad_demonstrations_score_negative_and_good_ones_positive(misled, name):
     policy, train, ref, misleading = misled
-    result = detect(name, policy, train, ref, **INFLUENCE_OPTIONS)
-    assert result.influence.shape == (len(train),)
-    assert np.isfinite(result.influence).all()
+    result = detect(name, policy, train, ref, batch_size=64)
+    assert result.score.shape == (len(train),)
+    assert np.isfinite(result.score).all()
     assert result.diagnostics["detector"] == name
-    assert np.mean(result.influence[misleading] < 0) >= 0.9
-    assert np.median(result.influence[~misleading]) > 0
+    assert np.mean(result.score[misleading] < 0) >= 0.9
+    assert np.median(result.score[~misleading]) > 0
 
 
 @pytest.mark.parametrize("name", [n for n in DETECTORS if n != "paper"])
-def test_new_detectors_are_deterministic_and_ignore_influence_options(misled, name):
+def test_an_option_a_detector_does_not_have_is_refused_not_dropped(misled, name):
     policy, train, ref, _ = misled
-    one = detect(name, policy, train, ref, seed=3, damping=1e-3).influence
-    two = detect(name, policy, train, ref, seed=3).influence
-    np.testing.assert_array_equal(one, two)
+    with pytest.raises(DemoscrubError, match=f"detector '{name}' has no option 'damping'"):
+        detect(name, policy, train, ref, damping=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "message"),
+    [
+        ("cv-residual", {"folds": 1}, "folds must be at least 2"),
+        ("refit-residual", {"rounds": 0}, "rounds must be positive"),
+        ("residual", {"batch_size": 0}, "batch_size must be positive"),
+        ("paper", {"solver": "magic"}, "unknown solver 'magic'"),
+        ("paper", {"curvature": "flat"}, "unknown curvature 'flat'"),
+    ],
+)
+def test_detector_options_are_validated_once_before_any_work(misled, name, options, message):
+    policy, train, ref, _ = misled
+    with pytest.raises(DemoscrubError, match=message):
+        detect(name, policy, train, ref, **options)
 
 
 def test_only_the_cross_validation_depends_on_the_seed(misled):
@@ -45,8 +58,8 @@ def test_only_the_cross_validation_depends_on_the_seed(misled):
     no seed)."""
     policy, train, ref, _ = misled
     for name in [n for n in DETECTORS if n != "paper"]:
-        one = detect(name, policy, train, ref, seed=0).influence
-        two = detect(name, policy, train, ref, seed=7).influence
+        one = detect(name, policy, train, ref, seed=0).score
+        two = detect(name, policy, train, ref, seed=7).score
         assert np.array_equal(one, two) == (name != "cv-residual"), name
 
 
@@ -54,7 +67,7 @@ def test_paper_r_is_one_half_at_an_unregularised_minimum(misled):
     """At a minimum without ridge the training gradients sum to zero, and so do the influences:
     eq. 12 then gives r = 1/2 whatever the data (docs/detectors.md, Algorithm 1)."""
     policy, train, ref, _ = misled
-    influence = detect("paper", policy, train, ref, solver="direct", damping=0.0).influence
+    influence = detect("paper", policy, train, ref, solver="direct", damping=0.0).score
     assert abs(influence.sum()) < 1e-9 * np.abs(influence).sum()
     assert negative_proportion(influence) == pytest.approx(0.5, abs=1e-9)
 
@@ -63,7 +76,7 @@ def test_default_detector_is_registered_and_used_by_clean(misled):
     policy, train, ref, _ = misled
     assert DEFAULT_DETECTOR in DETECTORS
     outcome = clean(train, ref, policy)
-    assert outcome.result.diagnostics["detector"] == DEFAULT_DETECTOR
+    assert outcome.scores.diagnostics["detector"] == DEFAULT_DETECTOR
 
 
 def test_unknown_detector_is_a_user_error(misled):

@@ -26,7 +26,7 @@ def test_linear_scores_are_tolerance_minus_least_squares_loss():
     losses = least_squares_losses(train.states, train.actions, train.states, train.actions)
     ratio = chi2(train.action_dim).ppf(OUTLIER_QUANTILE) / chi2(train.action_dim).median()
     expected_tau = np.median(losses) * ratio
-    np.testing.assert_allclose(result.influence, expected_tau - losses, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(result.score, expected_tau - losses, rtol=1e-7, atol=1e-10)
     np.testing.assert_allclose(result.diagnostics["tolerance"], expected_tau, rtol=1e-7)
 
 
@@ -51,6 +51,6 @@ def test_injected_bad_demonstration_is_the_most_negative():
     actions[17] += 3.0
     train = DemoSet(train.states, actions, ids=train.ids, episodes=train.episodes)
     policy, _ = fit_policy(train, "linear")
-    scores = residual(policy, train, ref, seed=5, curvature="hessian", damping=1.0).influence
+    scores = residual(policy, train, ref, seed=5).score
     assert np.argmin(scores) == 17 and scores[17] < 0
     assert np.mean(np.delete(scores, 17) > 0) >= 0.95

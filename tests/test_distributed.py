@@ -132,7 +132,7 @@ def test_torchrun_cli_writes_the_single_process_csv(problem, tmp_path):
     a, b = pd.read_csv(tmp_path / "one.csv"), pd.read_csv(tmp_path / "two.csv")
     assert list(a.columns) == list(b.columns)
     assert (a["row"] == b["row"]).all() and (a["negative"] == b["negative"]).all()
-    np.testing.assert_allclose(b["influence"], a["influence"], rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(b["score"], a["score"], rtol=1e-8, atol=1e-14)
 
 
 def test_device_option_rejects_a_missing_gpu(problem):

@@ -93,6 +93,22 @@ def test_no_output_option_overwrites_an_input(files, name, option, target):
     assert digests(files) == before
 
 
+@pytest.mark.parametrize(
+    ("target", "extra"),
+    [("angles.csv", []), ("frames/out.csv", []), ("frames/video_000000000000_keypoints.json", [])],
+)
+def test_record_never_writes_over_or_into_its_inputs(tmp_path, target, extra):
+    from fixtures_datasets import write_angles, write_openpose_frames
+
+    frames = write_openpose_frames(tmp_path / "frames")
+    write_angles(tmp_path / "angles.csv", frames)
+    before = digests(tmp_path) | digests(frames)
+    result = run("record", frames, "--angles", tmp_path / "angles.csv", "--out",
+                 tmp_path / target, *extra)
+    assert_one_line_error(result)
+    assert digests(tmp_path) | digests(frames) == before
+
+
 @pytest.mark.parametrize("link", ["symlink", "hardlink"])
 def test_an_output_that_is_a_link_to_an_input_is_refused(files, link):
     (os.symlink if link == "symlink" else os.link)(files / "train.csv", files / "alias.csv")
@@ -177,7 +193,7 @@ def test_reference_columns_are_matched_by_name(files):
                    "--out", files / f"scores_{ref}").exit_code == 0
     a = pd.read_csv(files / "scores_ref.csv")
     b = pd.read_csv(files / "scores_ref_permuted.csv")
-    np.testing.assert_allclose(a["influence"], b["influence"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a["score"], b["score"], rtol=1e-9, atol=1e-12)
 
 
 def test_evaluate_matches_test_columns_by_name(files):

@@ -326,7 +326,8 @@ def test_the_command_refuses_a_render_format_before_touching_the_robot(tmp_path)
         "--policy", str(tmp_path / "policy.pt"), "x", "--robot", "tcp://127.0.0.1:1",
         "--render", "out.jpg",
     ])
-    assert isinstance(result.exception, DemoscrubError) and ".png or .gif" in str(result.exception)
+    assert isinstance(result.exception, DemoscrubError)
+    assert "expected one of .png, .gif" in str(result.exception)
     assert not isinstance(result.exception, RobotConnectionError)
 
 

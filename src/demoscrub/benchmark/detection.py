@@ -109,14 +109,14 @@ def share_rows(
         start = time.perf_counter()
         result = detect(name, base, train, bench.reference, seed=seed, quiet=True)
         seconds = time.perf_counter() - start
-        handling = algorithm1(result.influence, alpha)
+        handling = algorithm1(result.score, alpha)
         after = base
         if len(handling.removed):
             after, _ = fit_policy(train.subset(handling.kept), policy, seed=seed)
         rows.append({
             "detector": name,
             **common,
-            **detection_quality(result.influence, misleading),
+            **detection_quality(result.score, misleading),
             "r": handling.r_before,
             "n_removed": len(handling.removed),
             "misleading_removed": int(misleading[handling.removed].sum()),
@@ -195,7 +195,7 @@ def synthetic_table(
         misleading = np.isin(np.arange(n), bad)
         base, _ = fit_policy(train, policy, seed=seed)
         for name in detectors:
-            scores = detect(name, base, train, reference, seed=seed, quiet=True).influence
+            scores = detect(name, base, train, reference, seed=seed, quiet=True).score
             worst = np.argsort(scores, kind="stable")[: len(bad)]
             rows.append({
                 "detector": name, "n_train": n, "share": share,

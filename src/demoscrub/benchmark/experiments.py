@@ -51,11 +51,11 @@ from demoscrub.benchmark.generator import MISLEADING_SHARES, NaoBenchmark, share
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.registry import DEFAULT_DETECTOR, detect
 from demoscrub.handling import algorithm1, negative_proportion, remove_all_negative
+from demoscrub.influence.loss import mse as per_demo_mse
 from demoscrub.metrics import COVARIATE_SHIFT_AUC, covariate_shift_auc, euclidean_errors, mse, pcr
 from demoscrub.pipeline import compute_influence, default_l2
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.policies.limiting_filter import nao_paper_filter
-from demoscrub.policies.loss import mse as per_demo_mse
 from demoscrub.policies.models import make_policy
 from demoscrub.policies.nao_imitation import NaoImitationPolicy, check_layout, normalise_keypoints
 from demoscrub.progress import Bar
@@ -609,7 +609,7 @@ def run_regime(
     with progress(f"{regime}: influence ({detector})", len(sets)) as bar:
         for tag, ts in sets.items():
             result = detect(detector, bases[tag], ts.demos, reference, seed=seed, quiet=True)
-            influences[tag], diagnostics[tag] = result.influence, result.diagnostics
+            influences[tag], diagnostics[tag] = result.score, result.diagnostics
             bar.advance()
     watch.lap("influence")
 
@@ -717,7 +717,7 @@ def alpha_selection(
     and its test PCR is read from Table III beside the best one there.
     """
     influence_part, validation_part = split_reference(reference, seed=seed)
-    influence = detect(detector, base, train, influence_part, seed=seed, quiet=True).influence
+    influence = detect(detector, base, train, influence_part, seed=seed, quiet=True).score
     total = distinct_removals(removal_sets(influence, ALPHAS))
     with progress(f"{regime}: alpha selection without the test set", total) as bar:
 

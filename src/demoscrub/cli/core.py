@@ -24,7 +24,6 @@ from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
 from demoscrub.influence import distributed
 from demoscrub.influence.curvature import CURVATURES
-from demoscrub.influence.functional import FlatPolicy
 from demoscrub.influence.scores import ALL_SOLVERS
 from demoscrub.metrics import DEFAULT_PCR_THRESHOLD, euclidean_errors, mse, pcr
 from demoscrub.policies.io import TrainedPolicy, load_policy, save_policy
@@ -122,25 +121,24 @@ def influence_options(f):
     return f
 
 
-INFLUENCE_OPTIONS = ("curvature", "solver", "damping")
+#: Command-line options that become fields of the detector's options dataclass.
+DETECTOR_OPTIONS = ("curvature", "solver", "damping", "batch_size", "device")
 
 
-def check_detector_options(detector: str) -> None:
-    """Refuse influence-only options given explicitly with a detector that ignores them."""
-    if detector == "paper":
-        return
+def detector_options(detector: str) -> dict:
+    """The detector options given on the command line, validated by the detector's options
+    dataclass (which refuses one it does not have) before any work."""
+    from demoscrub.detectors import get_detector
+
     ctx = click.get_current_context()
-    given = [
-        name for name in INFLUENCE_OPTIONS
-        if ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
-    ]
-    if given:
-        flags = ", ".join(f"--{name}" for name in given)
-        verb, pronoun = ("applies", "it") if len(given) == 1 else ("apply", "them")
-        raise DemoscrubError(
-            f"{flags} {verb} to --detector paper only; --detector {detector} does not use "
-            f"{pronoun}"
-        )
+    given = {
+        name: ctx.params[name]
+        for name in DETECTOR_OPTIONS
+        if name in ctx.params
+        and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+    }
+    get_detector(detector).make_options(given)
+    return given
 
 
 def _check_values(*sets: DemoSet) -> None:
@@ -155,7 +153,7 @@ def _check_values(*sets: DemoSet) -> None:
 
 def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
     """A saved policy file, or a policy derived from ``train`` by name."""
-    from demoscrub.pipeline import fit_policy
+    from demoscrub.policies.fit import fit_policy
 
     limiting = read_limiting_filter(limits_path) if limits_path else None
     if spec.endswith(".pt"):
@@ -171,14 +169,9 @@ def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
         if limiting is not None:
             policy.limiting_filter = limiting.aligned(policy.action_names)
         return policy, None
-    policy, report = fit_policy(
+    return fit_policy(
         train, spec, l2=l2, seed=seed, limiting_filter=limiting, max_iter=max_iter, quiet=quiet
     )
-    if distributed.world()[1] > 1:
-        # Every process derived theta_hat; rank 0's is scored so that all shards agree exactly.
-        flat = FlatPolicy(policy.module)
-        flat.load(distributed.broadcast_parameters(flat.theta()))
-    return policy, report
 
 
 def _emit(summary: dict, as_json: bool, lines: list[str]) -> None:
@@ -353,8 +346,8 @@ def influence(
     """
     from demoscrub.detectors import detect
 
-    check_detector_options(detector)
-    if detector != "paper" and (device != "cpu" or distributed.launched_by_torchrun()):
+    options = detector_options(detector)
+    if detector != "paper" and distributed.launched_by_torchrun():
         raise DemoscrubError(
             f"--detector {detector} runs in one process on the CPU; --device and torchrun "
             "apply to the paper detector"
@@ -382,27 +375,14 @@ def influence(
     if rank == 0:
         _check_values(data, reference)
     policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
-    result = detect(
-        detector,
-        policy,
-        data,
-        reference,
-        curvature=curvature,
-        solver=solver,
-        damping=damping,
-        batch_size=batch_size,
-        quiet=quiet,
-        seed=seed,
-        # --device and torchrun are the paper's detector's own.
-        **({"device": device} if detector == "paper" else {}),
-    )
+    result = detect(detector, policy, data, reference, seed=seed, quiet=quiet, **options)
     if rank != 0:
         return
     with all_or_nothing() as staging:
-        _write_frame(influence_frame(data, result.influence), staging.file(out))
+        _write_frame(score_frame(data, result.score), staging.file(out))
         if episodes_csv:
             _write_episode_table(
-                data, result.influence, np.zeros(len(data), bool), staging.file(episodes_csv)
+                data, result.score, np.zeros(len(data), bool), staging.file(episodes_csv)
             )
     negative = int(result.negative.sum())
     summary = {
@@ -451,13 +431,14 @@ def _write_episode_table(data: DemoSet, scores: np.ndarray, removed: np.ndarray,
     _write_frame(episode_table(data.episodes, scores, removed), path)
 
 
-def influence_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
+def score_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
+    """One line per training demonstration: row, id, episode, score, negative."""
     columns: dict[str, np.ndarray] = {"row": np.arange(len(data))}
     if data.ids is not None:
         columns["id"] = data.ids
     if data.episodes is not None:
         columns["episode"] = data.episodes
-    columns["influence"] = scores
+    columns["score"] = scores
     columns["negative"] = scores < 0
     return pd.DataFrame(columns)
 
@@ -581,7 +562,7 @@ def clean(
     """Remove the bad demonstrations of TRAIN, judged on the reference set REF; write the rest."""
     from demoscrub.pipeline import clean as run_clean
 
-    check_detector_options(detector)
+    options = detector_options(detector)
     if strategy == "top-k" and k is None:
         raise DemoscrubError("--strategy top-k needs --k")
     if out is None and not in_place and out_dataset is None:
@@ -613,9 +594,7 @@ def clean(
     data, reference = sets.train, sets.reference
     if (episodes_csv or figure_path) and data.episodes is None:
         raise DemoscrubError(f"{data.source}: per-episode output needs an 'episode' column")
-    if group_by is None:
-        group_by = "episode" if sets.fmt != "table" else None
-    group_by = None if group_by == "none" else group_by
+    group_by = {None: "default", "none": None}.get(group_by, group_by)
     if group_by == "episode" and data.episodes is None:
         raise DemoscrubError(f"{data.source}: --group-by episode needs an 'episode' column")
     _check_values(data, reference)
@@ -632,16 +611,8 @@ def clean(
         aggregate=aggregate,
         seed=seed,
         quiet=quiet,
-        curvature=curvature,
-        solver=solver,
-        damping=damping,
-        batch_size=batch_size,
+        detector_options=options,
     )
-    if not outcome.kept_rows.any():
-        raise DemoscrubError(
-            "every demonstration would be removed (all scores negative); "
-            "check that the reference set shows the same task"
-        )
     from demoscrub.data.episodic import episode_table, plot_episode_influence
 
     written = [] if sets.fmt != "table" else [out]
@@ -649,7 +620,7 @@ def clean(
         if removed_path:
             _write_frame(removal_log(data, outcome), staging.file(removed_path))
         if episodes_csv or figure_path:
-            table = episode_table(data.episodes, outcome.result.influence, ~outcome.kept_rows)
+            table = episode_table(data.episodes, outcome.scores.score, ~outcome.kept_rows)
             if episodes_csv:
                 _write_frame(table, staging.file(episodes_csv))
             if figure_path:
@@ -681,7 +652,7 @@ def clean(
         f"n_removed_{unit}": len(h.removed),
         "n_removed_rows": n_removed_rows,
         "n_kept_rows": int(outcome.kept_rows.sum()),
-        "diagnostics": outcome.result.diagnostics,
+        "diagnostics": outcome.scores.diagnostics,
     }
     _emit(
         summary,
@@ -694,7 +665,7 @@ def clean(
             *(f"wrote {w}" for w in written),
         ],
     )
-    _warn(outcome.result.diagnostics)
+    _warn(outcome.scores.diagnostics)
 
 
 def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
@@ -707,7 +678,7 @@ def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
             frame["id"] = data.ids[rows]
         if data.episodes is not None:
             frame["episode"] = data.episodes[rows]
-        frame["influence"] = outcome.result.influence[rows]
+        frame["score"] = outcome.scores.score[rows]
         return pd.DataFrame(frame)
     episodes = data.labels("episode")
     parts = []
@@ -717,13 +688,13 @@ def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
             "order": order,
             "episode": outcome.group_labels[g],
             "row": rows,
-            "episode_influence": outcome.group_scores[g],
-            "influence": outcome.result.influence[rows],
+            "episode_score": outcome.group_scores[g],
+            "score": outcome.scores.score[rows],
         }
         if data.ids is not None:
             part["id"] = data.ids[rows]
         parts.append(pd.DataFrame(part))
-    columns = ["order", "episode", "row", "id", "episode_influence", "influence"]
+    columns = ["order", "episode", "row", "id", "episode_score", "score"]
     if not parts:
         return pd.DataFrame(columns=[c for c in columns if c != "id" or data.ids is not None])
     return pd.concat(parts, ignore_index=True)

@@ -25,8 +25,10 @@ class Input(click.Path):
 class Output(click.Path):
     """A file (or, with ``folder=True``, a folder) the command writes."""
 
-    def __init__(self, *, folder: bool = False, suffixes: Iterable[str] | None = None) -> None:
-        super().__init__(dir_okay=folder, file_okay=not folder)
+    def __init__(
+        self, *, folder: bool = False, suffixes: Iterable[str] | None = None, path_type=None
+    ) -> None:
+        super().__init__(dir_okay=folder, file_okay=not folder, path_type=path_type)
         self.folder = folder
         self.suffixes = None if suffixes is None else tuple(suffixes)
 

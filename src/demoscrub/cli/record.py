@@ -10,7 +10,9 @@ from pathlib import Path
 import click
 
 from demoscrub.cli.options import Finite
-from demoscrub.data.io import write_demoset
+from demoscrub.cli.paths import Command, Input, Output
+from demoscrub.cli.signals import Terminated
+from demoscrub.data.io import TABLE_SUFFIXES, write_demoset
 from demoscrub.errors import DemoscrubError
 from demoscrub.perception.sources import Frame, open_source
 from demoscrub.progress import Bar, progress_bar
@@ -26,12 +28,13 @@ def _advancing(frames: Iterable[Frame], bar: Bar) -> Iterator[Frame]:
         bar.advance()
 
 
-@click.command()
-@click.argument("source")
-@click.option("--angles", "angles_path", type=click.Path(dir_okay=False, path_type=Path),
+@click.command(cls=Command)
+@click.argument("source", type=Input())
+@click.option("--angles", "angles_path", type=Input(dir_okay=False, path_type=Path),
               help="CSV of taught angles: frame (optional) + the 8 arm joint names, radians.")
 @click.option("--robot", "robot_url", help="Read the angles from a robot, e.g. tcp://nao.local:9559.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--out", required=True,
+              type=Output(suffixes=TABLE_SUFFIXES, path_type=Path),
               help="Demonstration set to write (.csv, .parquet or .npz).")
 @click.option("--episode", default=None, help="Episode label for every recorded demonstration.")
 @click.option("--min-confidence", default=0.3, show_default=True, type=Finite(0, 1),
@@ -42,7 +45,6 @@ def record(source, angles_path, robot_url, out, episode, min_confidence, quiet):
     OpenPose JSON files, a video, or webcam:N) paired with the angles a human taught for it.
     Ctrl-C ends a live recording and keeps what was recorded; so do SIGTERM and SIGHUP, after
     which the exit status is 128 + the signal's number."""
-    from demoscrub.cli.main import Terminated  # main imports this module: only once it runs
 
     if (angles_path is None) == (robot_url is None):
         raise DemoscrubError("give exactly one of --angles FILE or --robot URL")

@@ -16,7 +16,8 @@ import click
 
 from demoscrub.atomic import atomic_path
 from demoscrub.cli.options import Finite
-from demoscrub.errors import DemoscrubError
+from demoscrub.cli.paths import Command, Input, Output
+from demoscrub.cli.signals import Terminated
 from demoscrub.imitation import STOP_SIGNALS, FrameOutcome, imitate, robot_policy
 from demoscrub.nao.bridge import NaoBridge
 from demoscrub.nao.sim import SimulatedMotion, SimulatedRobot, posture_changes, serve
@@ -36,11 +37,11 @@ def _keypoints(
         yield label, item if isinstance(item, Keypoints) else estimate(item, source=label)
 
 
-@click.command("imitate")
+@click.command("imitate", cls=Command)
 @click.option("--policy", "policy_path", required=True,
-              type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              type=Input(exists=True, dir_okay=False, path_type=Path),
               help="The trained policy file (from demoscrub's policy derivation).")
-@click.argument("source")
+@click.argument("source", type=Input())
 @click.option("--robot", "robot_url", required=True,
               help="NAOqi address (tcp://HOST:9559, or HOST), or 'sim' for a simulated Nao here.")
 @click.option("--speed", default=0.2, show_default=True, type=Finite(0, 1, min_open=True),
@@ -51,7 +52,7 @@ def _keypoints(
               help="Joints below this confidence count as missing (the frame is held).")
 @click.option("--settle", default=3.0, show_default=True, type=Finite(min=0),
               help="Seconds allowed after the last frame to reach its pose (a photo is one frame).")
-@click.option("--render", "render_path", type=click.Path(dir_okay=False, path_type=Path),
+@click.option("--render", "render_path", type=Output(suffixes=RENDER_SUFFIXES, path_type=Path),
               help="Picture of the run: .png (last frame beside the robot's final posture) or "
                    ".gif (every frame beside its command).")
 @click.option("--timeout", default=5.0, show_default=True, type=Finite(min=0, min_open=True),
@@ -63,11 +64,8 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
     video, or webcam:N) with a Nao: key joints -> policy -> limiting filter -> safety -> robot,
     frame by frame. The robot wakes up first and rests at the end, also on Ctrl-C, SIGTERM and
     SIGHUP (after those two the exit status is 128 + the signal's number)."""
-    from demoscrub.cli.main import Terminated  # main imports this module: only once it runs
     from demoscrub.policies.io import load_policy
 
-    if render_path is not None and render_path.suffix.lower() not in RENDER_SUFFIXES:
-        raise DemoscrubError(f"--render {render_path}: expected a .png or .gif file")
     trained = load_policy(policy_path)
     policy = robot_policy(trained.predict, trained.state_names, trained.action_names,
                           str(policy_path))
@@ -147,7 +145,6 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
 def sim_nao_command(port, host, render_dir, render_every):
     """Serve a simulated Nao (ALMotion over qi, like NAOqi on a robot) until Ctrl-C (exit status
     0), SIGTERM or SIGHUP (128 + the signal's number)."""
-    from demoscrub.cli.main import Terminated  # main imports this module: only once it runs
 
     # A shell starts background jobs with SIGINT ignored, and Python then never raises
     # KeyboardInterrupt: take Ctrl-C (and the SIGINT a supervisor sends) back explicitly.

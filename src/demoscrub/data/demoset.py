@@ -46,6 +46,9 @@ class DemoSet:
     lines
         The line of the source file each demonstration was read from (text files), so that
         messages name the line a user sees in an editor; without it they name the 0-based row.
+    layout
+        The layout it was read from: ``table``, or the episodic data set formats ``robomimic``,
+        ``lerobot``, ``minari`` (whose tools keep or drop whole episodes).
     """
 
     states: np.ndarray
@@ -57,6 +60,7 @@ class DemoSet:
     extra: pd.DataFrame | None = None
     source: str = "<memory>"
     lines: np.ndarray | None = None
+    layout: str = "table"
 
     def __post_init__(self) -> None:
         self.states = np.asarray(self.states, dtype=np.float64)
@@ -135,6 +139,7 @@ class DemoSet:
             extra=None if self.extra is None else self.extra.iloc[rows].reset_index(drop=True),
             source=self.source,
             lines=None if self.lines is None else self.lines[rows],
+            layout=self.layout,
         )
 
     def aligned(self, state_names: list[str], action_names: list[str], contract: str) -> DemoSet:
@@ -163,7 +168,7 @@ class DemoSet:
         a = [self.action_names.index(n) for n in action_names]
         return DemoSet(
             self.states[:, s], self.actions[:, a], list(state_names), list(action_names),
-            self.ids, self.episodes, self.extra, self.source, self.lines,
+            self.ids, self.episodes, self.extra, self.source, self.lines, self.layout,
         )
 
     def check_compatible(self, other: DemoSet) -> DemoSet:

@@ -24,20 +24,21 @@ demonstrations step 1 kept: held-out losses are compared with held-out losses.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.base import Scores, positive
 from demoscrub.detectors.refit import (
     REFIT_MAX_ITER,
-    policy_l2,
     refit_rounds,
     trimmed_refit,
     trimmed_rows,
 )
 from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance
 from demoscrub.errors import DemoscrubError
-from demoscrub.influence.scores import InfluenceResult
+from demoscrub.policies.fit import policy_l2
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
@@ -64,26 +65,41 @@ def fold_assignment(train: DemoSet, folds: int, seed: int = 0) -> np.ndarray:
     return fold_of_group[inverse]
 
 
+@dataclass(frozen=True)
+class CrossvalOptions:
+    """``folds`` of whole episodes; ``max_iter`` L-BFGS iterations of the trimmed re-fit and
+    ``fold_max_iter`` of each fold's fit; ``batch_size`` demonstrations per forward pass."""
+
+    folds: int = DEFAULT_FOLDS
+    max_iter: int = REFIT_MAX_ITER
+    fold_max_iter: int = FOLD_MAX_ITER
+    batch_size: int = 8192
+
+    def __post_init__(self) -> None:
+        if self.folds < 2:
+            raise DemoscrubError(f"folds must be at least 2, got {self.folds}")
+        for name in ("max_iter", "fold_max_iter", "batch_size"):
+            positive(name, getattr(self, name))
+
+
 def cv_residual(
     policy: TrainedPolicy,
     train: DemoSet,
     reference: DemoSet,
+    options: CrossvalOptions | None = None,
     *,
-    folds: int = DEFAULT_FOLDS,
     seed: int = 0,
-    max_iter: int = REFIT_MAX_ITER,
-    fold_max_iter: int = FOLD_MAX_ITER,
-    batch_size: int = 8192,
     quiet: bool = True,
-    **_unused,
-) -> InfluenceResult:
-    """tau_cv - L(z_n, theta_{-fold(n)}) (module docstring). ``policy`` is not modified; options
-    of the influence detectors are accepted and ignored."""
-    if folds < 2:
-        raise ValueError(f"folds must be at least 2, got {folds}")
+) -> Scores:
+    """tau_cv - L(z_n, theta_{-fold(n)}) (module docstring); ``seed`` deals the folds.
+    ``policy`` is not modified."""
+    options = options or CrossvalOptions()
+    max_iter, fold_max_iter, batch_size = (
+        options.max_iter, options.fold_max_iter, options.batch_size
+    )
     reference = train.check_compatible(reference)
     start = time.perf_counter()
-    fold = fold_assignment(train, folds, seed)
+    fold = fold_assignment(train, options.folds, seed)
     n_folds = int(fold.max() + 1)
     l2 = policy_l2(policy)
     with progress_bar("cross-validated residuals", n_folds + 1, quiet) as bar:
@@ -112,4 +128,4 @@ def cv_residual(
         "n_reference": len(reference),
         "seconds": {"total": time.perf_counter() - start},
     }
-    return InfluenceResult(scores, diagnostics)
+    return Scores(scores, diagnostics)

@@ -21,15 +21,17 @@ from __future__ import annotations
 
 import copy
 import time
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from torch import nn
 
 from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.base import Scores, positive
 from demoscrub.detectors.residual import residual_scores
-from demoscrub.influence.scores import InfluenceResult
 from demoscrub.policies.derivation import DerivationReport, derive_policy
+from demoscrub.policies.fit import policy_l2
 from demoscrub.policies.io import TrainedPolicy
 
 #: A trimmed fit must keep a majority of the set: beyond half, the "outliers" could be the data
@@ -50,16 +52,6 @@ def trimmed_rows(scores: np.ndarray, max_share: float = MAX_TRIMMED_SHARE) -> np
         keep = np.ones(len(scores), dtype=bool)
         keep[np.argsort(scores, kind="stable")[:limit]] = False
     return keep
-
-
-def policy_l2(policy: TrainedPolicy) -> float:
-    """The ridge penalty the policy was derived with (the default for its kind if unrecorded)."""
-    l2 = policy.info.get("derivation", {}).get("l2")
-    if l2 is None:
-        from demoscrub.pipeline import default_l2
-
-        l2 = default_l2(getattr(policy.module, "name", type(policy.module).__name__))
-    return float(l2)
 
 
 def trimmed_refit(
@@ -108,8 +100,7 @@ def refit_rounds(
     quiet: bool = True,
 ) -> Refit:
     """The re-fit and re-score loop."""
-    if rounds < 1:
-        raise ValueError(f"rounds must be at least 1, got {rounds}")
+    positive("rounds", rounds)
     l2 = policy_l2(policy)
     module = policy.module
     scores, tolerance = residual_scores(module, train, batch_size=batch_size)
@@ -129,26 +120,38 @@ def refit_rounds(
     return Refit(module, scores, tolerance, history)
 
 
+@dataclass(frozen=True)
+class RefitOptions:
+    """``rounds`` of re-fit and re-score, ``max_iter`` L-BFGS iterations per re-fit,
+    ``batch_size`` demonstrations per forward pass."""
+
+    rounds: int = 1
+    max_iter: int = REFIT_MAX_ITER
+    batch_size: int = 8192
+
+    def __post_init__(self) -> None:
+        for name in ("rounds", "max_iter", "batch_size"):
+            positive(name, getattr(self, name))
+
+
 def refit_residual(
     policy: TrainedPolicy,
     train: DemoSet,
     reference: DemoSet,
+    options: RefitOptions | None = None,
     *,
-    rounds: int = 1,
-    max_iter: int = REFIT_MAX_ITER,
-    batch_size: int = 8192,
+    seed: int = 0,
     quiet: bool = True,
-    **_unused,
-) -> InfluenceResult:
+) -> Scores:
     """tau_1 - L(z_n, theta_1) at a policy re-fitted ``rounds`` times on the reference set and the
     training demonstrations the previous scores keep (warm start from theta_hat, the same ridge
-    penalty and normalisation). ``policy`` is not modified. Options of the influence detectors
-    are accepted and ignored."""
+    penalty and normalisation). ``policy`` is not modified; no random choice is made."""
+    options = options or RefitOptions()
     reference = train.check_compatible(reference)
     start = time.perf_counter()
     refit = refit_rounds(
-        policy, train, reference, rounds=rounds, max_iter=max_iter, batch_size=batch_size,
-        quiet=quiet,
+        policy, train, reference, rounds=options.rounds, max_iter=options.max_iter,
+        batch_size=options.batch_size, quiet=quiet,
     )
     scores = refit.scores
     diagnostics = {
@@ -159,4 +162,4 @@ def refit_residual(
         "n_reference": len(reference),
         "seconds": {"total": time.perf_counter() - start},
     }
-    return InfluenceResult(scores, diagnostics)
+    return Scores(scores, diagnostics)

@@ -12,44 +12,50 @@ docs/detectors.md compares them.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from typing import Any
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.crossval import cv_residual
-from demoscrub.detectors.refit import refit_residual
-from demoscrub.detectors.residual import residual
-from demoscrub.errors import DemoscrubError
-from demoscrub.influence.scores import InfluenceResult
+from demoscrub.detectors.base import Detector, Scores
+from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
+from demoscrub.detectors.paper import PaperOptions, paper
+from demoscrub.detectors.refit import RefitOptions, refit_residual
+from demoscrub.detectors.residual import ResidualOptions, residual
+from demoscrub.errors import check_choice
 from demoscrub.policies.io import TrainedPolicy
 
-Detector = Callable[..., InfluenceResult]
-
-
-def paper(
-    policy: TrainedPolicy, train: DemoSet, reference: DemoSet, *, seed: int = 0, **options
-) -> InfluenceResult:
-    """The paper's detector: I_n, the influence of z_n on the mean reference loss. It makes no
-    random choice; ``seed`` is accepted like every detector's."""
-    from demoscrub.pipeline import compute_influence
-
-    return compute_influence(policy, train, reference, **options)
-
-
 DETECTORS: dict[str, Detector] = {
-    "paper": paper,
-    "residual": residual,
-    "refit-residual": refit_residual,
-    "cv-residual": cv_residual,
+    d.name: d
+    for d in (
+        Detector("paper", paper, PaperOptions, "the seed paper's influence I_n (eq. 11)"),
+        Detector("residual", residual, ResidualOptions, "in-sample loss against tau"),
+        Detector("refit-residual", refit_residual, RefitOptions, "loss after a trimmed re-fit"),
+        Detector("cv-residual", cv_residual, CrossvalOptions, "held-out loss by episode folds"),
+    )
 }
 DEFAULT_DETECTOR = "cv-residual"
 
 
+def get_detector(name: str) -> Detector:
+    """The detector called ``name``."""
+    check_choice("detector", name, DETECTORS)
+    return DETECTORS[name]
+
+
 def detect(
-    name: str, policy: TrainedPolicy, train: DemoSet, reference: DemoSet, **options
-) -> InfluenceResult:
-    """Score every training demonstration with the named detector."""
-    if name not in DETECTORS:
-        raise DemoscrubError(f"unknown detector {name!r}; expected one of {', '.join(DETECTORS)}")
-    result = DETECTORS[name](policy, train, reference, **options)
-    result.diagnostics.setdefault("detector", name)
-    return result
+    name: str,
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    *,
+    seed: int = 0,
+    quiet: bool = True,
+    **options: Any,
+) -> Scores:
+    """Score every training demonstration with the named detector; ``options`` are the fields of
+    its options dataclass (an unknown one is refused)."""
+    detector = get_detector(name)
+    scores = detector.score(
+        policy, train, reference, detector.make_options(options), seed=seed, quiet=quiet
+    )
+    scores.diagnostics.setdefault("detector", name)
+    return scores

@@ -23,6 +23,7 @@ misleading ones included, and nothing would be negative.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -30,9 +31,9 @@ from scipy.stats import chi2
 from torch import nn
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.influence.scores import InfluenceResult
+from demoscrub.detectors.base import Scores, positive
+from demoscrub.influence.loss import mse
 from demoscrub.policies.io import TrainedPolicy
-from demoscrub.policies.loss import mse
 
 #: The quantile of the chi-square outlier rule (as in Rousseeuw and Van Driessen's reweighted
 #: minimum covariance determinant): 2.5 % of correct demonstrations are allowed to exceed it.
@@ -73,23 +74,35 @@ def residual_scores(
     return tolerance - losses, tolerance
 
 
+@dataclass(frozen=True)
+class ResidualOptions:
+    """``batch_size``: demonstrations per forward pass."""
+
+    batch_size: int = 8192
+
+    def __post_init__(self) -> None:
+        positive("batch_size", self.batch_size)
+
+
 def residual(
     policy: TrainedPolicy,
     train: DemoSet,
     reference: DemoSet,
+    options: ResidualOptions | None = None,
     *,
-    batch_size: int = 8192,
-    **_unused,
-) -> InfluenceResult:
-    """score_n = tau - L(z_n, theta_hat) (module docstring). The reference set is only checked for
-    compatibility; options of the influence detectors are accepted and ignored."""
+    seed: int = 0,
+    quiet: bool = True,
+) -> Scores:
+    """score_n = tau - L(z_n, theta_hat) (module docstring). The reference set is only matched to
+    the training set's columns; the score makes no random choice."""
+    options = options or ResidualOptions()
     reference = train.check_compatible(reference)
     start = time.perf_counter()
-    scores, tolerance = residual_scores(policy.module, train, batch_size=batch_size)
+    scores, tolerance = residual_scores(policy.module, train, batch_size=options.batch_size)
     diagnostics = {
         "tolerance": tolerance,
         "n_negative": int((scores < 0).sum()),
         "n_train": len(train),
         "seconds": {"total": time.perf_counter() - start},
     }
-    return InfluenceResult(scores, diagnostics)
+    return Scores(scores, diagnostics)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from demoscrub.policies.loss import LossFn, mse
+from demoscrub.influence.loss import LossFn, mse
 
 
 @dataclass

@@ -15,8 +15,8 @@ from torch import nn
 
 from demoscrub.influence.curvature import Curvature
 from demoscrub.influence.functional import FlatPolicy
+from demoscrub.influence.loss import LossFn, mse
 from demoscrub.influence.solvers import largest_eigenvalue, solve_cg
-from demoscrub.policies.loss import LossFn, mse
 from demoscrub.policies.models import LinearPolicy, Policy
 from demoscrub.progress import progress_bar
 

@@ -13,5 +13,3 @@ def mse(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean squared error over the action dimensions, one value per demonstration."""
     return ((predicted - target) ** 2).mean(-1)
 
-
-LOSSES: dict[str, LossFn] = {"mse": mse}
