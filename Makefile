@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install bench bench-peers clean-venv
+.PHONY: demo test test-min lint install bench bench-peers clean-venv
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,30 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	OMP_NUM_THREADS=1 $(BIN)/pytest
+
+# The oldest releases pyproject.toml admits, in a virtualenv of their own: .ci/min_requirements.py
+# turns every `>=X` (core, dev, nao and pose) into `==X`, pip installs the package under those
+# constraints, and the tests run, so a lower bound they fail with shows up here, not on a user's
+# machine. The virtualenv is made afresh whenever pyproject.toml changes. MIN_PYTEST_ARGS leaves out
+# tests marked `slow` (none are at present: the whole suite takes 2-5 minutes).
+MIN_VENV := .venv-min
+MIN_BIN := $(MIN_VENV)/bin
+MIN_STAMP := $(MIN_VENV)/.installed
+MIN_PYTEST_ARGS ?= -m "not slow"
+$(MIN_STAMP): pyproject.toml .ci/min_requirements.py
+	rm -rf $(MIN_VENV)
+	$(PYTHON) -m venv $(MIN_VENV)
+	$(MIN_BIN)/pip install --quiet --upgrade pip
+	$(MIN_BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
+	$(MIN_BIN)/python .ci/min_requirements.py --extra dev --extra nao --extra pose \
+		> $(MIN_VENV)/constraints.txt
+	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose]'
+	$(MIN_BIN)/pip check
+	touch $(MIN_STAMP)
+
+test-min: $(MIN_STAMP)
+	$(MIN_BIN)/ruff check src tests benchmarks
+	OMP_NUM_THREADS=1 $(MIN_BIN)/pytest $(MIN_PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
