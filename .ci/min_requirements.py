@@ -54,8 +54,12 @@ def minimum(requirement: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pyproject", type=Path, default=Path(__file__).parent.parent / "pyproject.toml")
-    parser.add_argument("--extra", action="append", default=[], help="also pin this extra's minimums")
+    parser.add_argument(
+        "--pyproject", type=Path, default=Path(__file__).resolve().parent.parent / "pyproject.toml"
+    )
+    parser.add_argument(
+        "--extra", action="append", default=[], help="also pin this extra's minimums"
+    )
     args = parser.parse_args(argv)
 
     project = tomllib.loads(args.pyproject.read_text(encoding="utf-8"))["project"]
