@@ -139,3 +139,91 @@ def test_writing_is_atomic_and_never_touches_the_input(tmp_path):
     assert len(read_demoset(out)) == 2
     assert hashlib.sha256(src.read_bytes()).hexdigest() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv", "out.csv"]
+
+
+def npz_of(path, **arrays):
+    # savez pickles object arrays; the reader must refuse them rather than unpickle them.
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("keep", [0, 30, 200, -40, -1])
+def test_a_truncated_npz_is_refused_naming_the_file(tmp_path, keep):
+    src = tmp_path / "in.csv"
+    table().to_csv(src, index=False)
+    whole = tmp_path / "whole.npz"
+    write_demoset(read_demoset(src), whole)
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(whole.read_bytes()[:keep])
+    with pytest.raises(DemoscrubError, match=r"cut\.npz: cannot be read as npz: ") as info:
+        read_demoset(cut)
+    assert "\n" not in str(info.value)
+
+
+def test_a_damaged_parquet_is_refused_in_one_line(tmp_path):
+    path = tmp_path / "t.parquet"
+    table().to_parquet(path, index=False)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 3 : len(data) // 3 + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    with pytest.raises(DemoscrubError, match=r"t\.parquet: cannot be read as parquet: ") as info:
+        read_demoset(path)
+    assert "\n" not in str(info.value)
+
+
+STATES = np.zeros((4, 2))
+ACTIONS = np.zeros((4, 1))
+
+
+@pytest.mark.parametrize(
+    ("arrays", "message"),
+    [
+        (
+            {"states": np.array([1.0, "a"], dtype=object), "actions": ACTIONS},
+            "cannot be read as npz: Object arrays cannot be loaded",
+        ),
+        ({"states": np.zeros((4, 2, 2)), "actions": ACTIONS}, r"'states' has shape \(4, 2, 2\)"),
+        ({"states": np.float64(1.0), "actions": ACTIONS}, r"'states' has shape \(\)"),
+        ({"states": STATES, "actions": np.ones((4, 1), complex)}, "holds complex128 values"),
+        ({"states": STATES, "actions": ACTIONS[:3]}, r"different lengths \[3, 4\]"),
+        ({"states": STATES, "actions": ACTIONS, "id": np.zeros((4, 2))}, "'id' has shape"),
+        (
+            {"states": STATES, "actions": ACTIONS, "state_names": np.array([["a", "b"]])},
+            "state_names has shape",
+        ),
+        (
+            {"states": STATES, "actions": ACTIONS, "state_names": np.array(["a", "b", "c"])},
+            "state_names has 3 names for 2 columns",
+        ),
+        (
+            {
+                "states": STATES,
+                "actions": ACTIONS,
+                "state_names": np.array(["state.x", "state.y"]),
+                "action_names": np.array(["state.x"]),
+            },
+            "'state.x' is given twice",
+        ),
+        ({"states": STATES}, "has 'states' but no 'actions'"),
+        ({"state.x": np.zeros(4), "action.a": np.zeros(3)}, r"different lengths \[3, 4\]"),
+    ],
+)
+def test_ill_shaped_npz_arrays_are_refused_naming_the_file(tmp_path, arrays, message):
+    with pytest.raises(DemoscrubError, match=message) as info:
+        read_demoset(npz_of(tmp_path / "bad.npz", **arrays))
+    assert str(tmp_path / "bad.npz") in str(info.value)
+
+
+def test_parquet_text_that_is_not_utf8_is_refused_at_reading(tmp_path):
+    path = tmp_path / "t.parquet"
+    table().assign(id=[f"q{i}" for i in range(5)]).to_parquet(path, index=False, compression=None)
+    path.write_bytes(path.read_bytes().replace(b"q3", b"q\xff"))
+    with pytest.raises(DemoscrubError, match=r"t\.parquet: cannot be read as parquet: .*UTF8"):
+        read_demoset(path)
+
+
+def test_parquet_ids_that_are_lists_are_refused_naming_the_row(tmp_path):
+    path = tmp_path / "t.parquet"
+    table().assign(id=[[i] for i in range(5)]).to_parquet(path, index=False)
+    with pytest.raises(DemoscrubError, match="row 0, column 'id': holds a list or record"):
+        read_demoset(path)

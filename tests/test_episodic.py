@@ -117,14 +117,14 @@ def test_table_episodes_are_selected_by_the_episode_column(tmp_path):
 
 
 def test_step_matrix_names_and_image_rule():
-    matrix, names = step_matrix(np.arange(12).reshape(3, 2, 2), "state.rot")
+    matrix, names = step_matrix(np.arange(12).reshape(3, 2, 2), "state.rot", "rot")
     assert matrix.shape == (3, 4) and names == [
         "state.rot[0,0]",
         "state.rot[0,1]",
         "state.rot[1,0]",
         "state.rot[1,1]",
     ]
-    assert step_matrix(np.arange(3), "state.z")[1] == ["state.z"]
+    assert step_matrix(np.arange(3), "state.z", "z")[1] == ["state.z"]
     assert is_image((84, 84, 3), np.float32) and is_image((84, 84), np.uint8)
     assert not is_image((3, 3), np.float64) and not is_image((7,), np.uint8)
     assert split_keys(" a, b ,,c") == ["a", "b", "c"] and split_keys(None) == []

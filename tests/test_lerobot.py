@@ -368,3 +368,84 @@ def test_pooled_stats_equal_stats_of_the_concatenated_episodes():
 def test_column_stats_keep_shape_and_compute_quantiles():
     out = column_stats(np.arange(10, 20), {"min": [0], "q10": [0.0], "count": [0]})
     assert out == {"min": [10.0], "q10": [pytest.approx(10.9)], "count": [10]}
+
+
+def edit_json(path: Path, change) -> None:
+    path.write_text(json.dumps(change(json.loads(path.read_text()))))
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda i: [i], "info.json: holds a JSON list, expected an object"),
+        (lambda i: dict(i, features=["action"]), "'features' must map each feature"),
+        (lambda i: dict(i, features={"action": 3}), "'features' must map each feature"),
+        (lambda i: dict(i, data_path=7), "'data_path' must be a path template"),
+        (lambda i: dict(i, chunks_size=0), "'chunks_size' 0 is not a positive integer"),
+        (lambda i: dict(i, data_path="data/{chunk}.parquet"), "does not fit the fields"),
+        (lambda i: dict(i, data_path="data/{episode_index.x}"), "does not fit the fields"),
+    ],
+)
+def test_odd_info_json_is_refused_naming_it(tmp_path, change, message):
+    root = write_v21(tmp_path / "ds")
+    edit_json(root / "meta" / "info.json", change)
+    with pytest.raises(DemoscrubError, match=message) as info:
+        read_lerobot(root)
+    assert str(root) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("{not json", "episodes.jsonl: line 5: not JSON"),
+        ("[1, 2]", "episodes.jsonl: line 5: expected a JSON object"),
+        ('{"episode_index": 4}', "lacks a non-negative integer 'episode_index' and 'length'"),
+        ('{"episode_index": "4", "length": 1}', "lacks a non-negative integer"),
+        ('{"episode_index": 3, "length": 5}', "episode 3 is listed more than once"),
+    ],
+)
+def test_odd_episode_records_are_refused_naming_the_line(tmp_path, line, message):
+    root = write_v21(tmp_path / "ds")
+    with open(root / "meta" / "episodes.jsonl", "a") as handle:
+        handle.write(line + "\n")
+    with pytest.raises(DemoscrubError, match=message):
+        read_lerobot(root)
+
+
+@pytest.mark.parametrize("version", WRITERS)
+def test_a_damaged_parquet_file_is_refused_in_one_line_naming_it(tmp_path, version):
+    root = WRITERS[version](tmp_path / "ds")
+    damaged = sorted((root / "data").rglob("*.parquet"))[0]
+    damaged.write_bytes(damaged.read_bytes()[:-20])
+    with pytest.raises(DemoscrubError, match="cannot be read as parquet: ") as info:
+        read_lerobot(root)
+    assert str(damaged) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_damaged_or_odd_v30_episode_metadata_is_refused(tmp_path):
+    root = write_v30(tmp_path / "ds")
+    meta = root / "meta" / "episodes" / "chunk-000" / "file-001.parquet"
+    table = pq.read_table(meta)
+    position = table.schema.get_field_index("dataset_to_index")
+    pq.write_table(table.set_column(position, "dataset_to_index", pa.array([1.5, 2.5])), meta)
+    with pytest.raises(DemoscrubError, match="'dataset_to_index' must hold integers, not double"):
+        read_lerobot(root)
+    meta.write_bytes(b"PAR1 not really")
+    with pytest.raises(DemoscrubError, match="file-001.parquet: cannot be read as parquet"):
+        read_lerobot(root)
+
+
+def test_missing_values_are_refused_naming_the_row():
+    with pytest.raises(DemoscrubError, match="f: row 1 is missing"):
+        column_matrix(pa.array([[1.0, 2.0], None]), "f")
+    with pytest.raises(DemoscrubError, match="f: row 1 is missing"):
+        column_matrix(pa.array([True, None]), "f")
+    with pytest.raises(DemoscrubError, match="f: a list holds a missing value"):
+        column_matrix(pa.array([[1.0, None]]), "f")
+
+
+def test_a_folder_listing_no_episodes_is_refused(tmp_path):
+    root = write_v21(tmp_path / "ds")
+    (root / "meta" / "episodes.jsonl").write_text("\n")
+    with pytest.raises(DemoscrubError, match="episodes.jsonl: lists no episodes"):
+        read_lerobot(root)

@@ -119,3 +119,32 @@ def test_kept_episodes_written_as_json_list_original_unchanged(tmp_path):
     with pytest.raises(DemoscrubError, match=r"\[7\]"):
         write_kept_episodes(root, [0, 7], tmp_path / "bad.json")
     assert not (tmp_path / "bad.json").exists()
+
+
+def test_a_truncated_data_file_is_refused_in_one_line_naming_it(tmp_path):
+    file = write_minari(tmp_path / "ds") / "data" / "main_data.hdf5"
+    file.write_bytes(file.read_bytes()[:2500])
+    with pytest.raises(DemoscrubError, match="main_data.hdf5: cannot be read as HDF5: ") as info:
+        read_minari(file)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("episode_1", np.zeros(3), "episode_1 is an array, not an episode group"),
+        ("episode_01", np.zeros(3), "groups episode_01 and episode_1 are one episode"),
+        ("episode_1/actions", np.float64(1.0), "episode_1/actions: a single value"),
+        ("episode_1/actions", np.array([b"up", b"up"]), "episode_1/actions: values of type"),
+        ("episode_1/observations", np.zeros((3, 5)), "episode_1: has 5 state and 2 action"),
+    ],
+)
+def test_odd_datasets_are_refused_naming_the_place(tmp_path, name, value, message):
+    file = write_minari(tmp_path / "ds") / "data" / "main_data.hdf5"
+    with h5py.File(file, "r+") as f:
+        if name in f:
+            del f[name]
+        f[name] = value
+    with pytest.raises(DemoscrubError, match=message) as info:
+        read_minari(file)
+    assert str(file) in str(info.value)

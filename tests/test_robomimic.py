@@ -135,6 +135,60 @@ def test_not_hdf5_is_refused(tmp_path):
         read_robomimic(path, "a")
 
 
+def test_a_truncated_file_is_refused_in_one_line_naming_it(robomimic_file, tmp_path):
+    cut = tmp_path / "cut.hdf5"
+    cut.write_bytes(robomimic_file.read_bytes()[:3000])
+    with pytest.raises(DemoscrubError, match=r"cut\.hdf5: cannot be read as HDF5: ") as info:
+        read_robomimic(cut, "robot0_eef_pos")
+    assert "\n" not in str(info.value)
+
+
+def replaced(path: Path, name: str, value) -> Path:
+    with h5py.File(path, "r+") as f:
+        del f[name]
+        if isinstance(value, str):
+            f.create_group(name)
+        else:
+            f[name] = value
+    return path
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("data/demo_1/obs", np.zeros(4), "data/demo_1 has no 'obs' group"),
+        ("data/demo_1/obs/robot0_eef_pos", "group", "data/demo_1/obs has no key 'robot0_eef_pos'"),
+        ("data/demo_1/actions", "group", "data/demo_1 has no 'actions'"),
+        ("data/demo_1/actions", np.float64(3.0), "demo_1/actions: a single value"),
+        ("data/demo_1/actions", np.array([b"up", b"up"]), "demo_1/actions: values of type |S2"),
+        ("data/demo_1/actions", np.ones((4, 2), complex), "values of type complex128"),
+        ("data/demo_1/actions", np.zeros((3, 7)), r"different lengths \[3, 4\]"),
+        ("data/demo_2/actions", np.zeros((2, 6)), "demo_2: has 5 state and 6 action columns"),
+        ("mask/worse_okay", np.array([1, 2]), "'mask/worse_okay' holds int64 values"),
+        ("mask/worse_okay", "group", "'mask/worse_okay' holds a group"),
+        ("mask/worse_okay", np.array([b"demo_0", b"\xff"]), "a demo name is not UTF-8"),
+        ("mask/worse_okay", np.array([], dtype="S1"), "'mask/worse_okay' names no demos"),
+    ],
+)
+def test_odd_datasets_are_refused_naming_the_place(robomimic_file, name, value, message):
+    replaced(robomimic_file, name, value)
+    with pytest.raises(DemoscrubError, match=message) as info:
+        read_robomimic(robomimic_file, "robot0_eef_pos,robot0_gripper_qpos", mask="worse_okay")
+    assert str(robomimic_file) in str(info.value)
+
+
+def test_names_read_from_the_file_keep_the_message_on_one_line(robomimic_file):
+    with h5py.File(robomimic_file, "r+") as f:
+        f["data/demo_0"].move("actions", "act\nions")
+    with pytest.raises(DemoscrubError, match="no 'actions'; it holds: 'act\\\\nions', obs") as info:
+        read_robomimic(robomimic_file, "robot0_eef_pos")
+    assert "\n" not in str(info.value)
+    with h5py.File(robomimic_file, "r+") as f:
+        f["data"].move("demo_0", "demo\n0")
+    with pytest.raises(DemoscrubError, match="demo name 'demo\\\\n0' holds control characters"):
+        read_robomimic(robomimic_file, "robot0_eef_pos")
+
+
 def test_new_mask_goes_to_a_copy_and_the_original_is_unchanged(robomimic_file, tmp_path):
     before = sha256(robomimic_file)
     out = tmp_path / "out" / "cleaned.hdf5"

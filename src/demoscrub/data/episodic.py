@@ -7,7 +7,9 @@ demonstration can be traced back to its place in the original file.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import h5py
@@ -17,7 +19,7 @@ from matplotlib.figure import Figure
 
 from demoscrub.atomic import atomic_path
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.io import TABLE_SUFFIXES, read_demoset
+from demoscrub.data.io import TABLE_SUFFIXES, read_demoset, unreadable
 from demoscrub.errors import DemoscrubError
 
 FORMATS = ("robomimic", "lerobot", "minari", "table")
@@ -38,15 +40,46 @@ def is_image(step_shape: tuple[int, ...], dtype: np.dtype) -> bool:
     return len(step_shape) >= 3 or (np.dtype(dtype) == np.uint8 and len(step_shape) >= 2)
 
 
-def step_matrix(values: np.ndarray, name: str) -> tuple[np.ndarray, list[str]]:
+@contextlib.contextmanager
+def reading_hdf5(path: Path) -> Iterator[None]:
+    """Turn what h5py raises for a damaged file inside the block into one error naming it.
+
+    Damage makes h5py fail with OSError, RuntimeError, KeyError, ValueError or TypeError,
+    depending on which structure it hit and on the first access that touches it; the block
+    should only find its way through the file and read arrays, so that none of these is ours.
+    """
+    try:
+        yield
+    except DemoscrubError:
+        raise
+    except Exception as exc:
+        raise unreadable(path, "HDF5", exc) from exc
+
+
+def shown(name: str) -> str:
+    """A name read from a file, quoted if it holds a line break or other control character so
+    that a message stays on one line."""
+    return name if name.isprintable() else repr(name)
+
+
+def listing(names: Iterable[str]) -> str:
+    """Names read from a file, comma-separated, each :func:`shown`."""
+    return ", ".join(shown(n) for n in names)
+
+
+def step_matrix(values: np.ndarray, name: str, where: str) -> tuple[np.ndarray, list[str]]:
     """A per-step feature [T, ...] as a float matrix [T, m] and one column name per entry.
 
     Scalars are named ``name``, vectors ``name[i]`` and small matrices (e.g. rotations)
-    ``name[i,j]``, flattened row-major.
+    ``name[i,j]``, flattened row-major. ``where`` names the array in messages.
     """
     values = np.asarray(values)
+    if values.ndim == 0:
+        raise DemoscrubError(f"{where}: a single value, expected one row per step")
+    if values.dtype.kind not in "biuf":
+        raise DemoscrubError(f"{where}: values of type {values.dtype} are not numbers")
     step_shape = values.shape[1:]
-    matrix = values.reshape(len(values), -1).astype(np.float64)
+    matrix = values.reshape(len(values), int(np.prod(step_shape))).astype(np.float64)
     if not step_shape:
         return matrix, [name]
     names = [f"{name}[{','.join(map(str, index))}]" for index in np.ndindex(*step_shape)]
@@ -108,14 +141,11 @@ def detect_format(path: str | os.PathLike) -> str:
             f"{path}: unknown format {suffix!r}; expected an HDF5 file, a LeRobot or Minari "
             f"folder, or one of {', '.join(TABLE_SUFFIXES)}"
         )
-    try:
-        with h5py.File(path, "r") as handle:
-            top = sorted(handle.keys())
-            data = handle.get("data")
-            if isinstance(data, h5py.Group) and any(k.startswith("demo_") for k in data):
-                return "robomimic"
-    except OSError as exc:
-        raise DemoscrubError(f"{path}: cannot be read as HDF5: {exc}") from exc
+    with reading_hdf5(path), h5py.File(path, "r") as handle:
+        top = sorted(handle.keys())
+        data = handle.get("data")
+        if isinstance(data, h5py.Group) and any(k.startswith("demo_") for k in data):
+            return "robomimic"
     if any(k.startswith("episode_") for k in top):
         return "minari"
     raise DemoscrubError(

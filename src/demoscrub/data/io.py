@@ -10,10 +10,12 @@ from __future__ import annotations
 import csv
 import fnmatch
 import os
+from collections.abc import Hashable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 from demoscrub.atomic import atomic_path
 from demoscrub.data.demoset import DemoSet, locate, show
@@ -55,12 +57,35 @@ def _read_table(path: Path) -> pd.DataFrame:
         if suffix == ".csv":
             return pd.read_csv(path)
         if what == "parquet":
-            return pd.read_parquet(path)
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = {k: archive[k] for k in archive.files}
+            table = pq.read_table(path)
+            # Text cells are decoded only when first used, far from here; bad UTF-8 shows now.
+            table.validate(full=True)
+            frame = table.to_pandas()
+        else:
+            with np.load(path, allow_pickle=False) as archive:
+                arrays = {k: archive[k] for k in archive.files}
     except Exception as exc:
         raise unreadable(path, what, exc) from exc
+    if what == "parquet":
+        _check_labels(frame, path)
+        return frame
     return _npz_to_frame(arrays, path)
+
+
+def _check_labels(frame: pd.DataFrame, path: Path) -> None:
+    """Refuse ids or episodes that are lists or records (Parquet cells can nest): a label is one
+    value that can be compared."""
+    for position, name in enumerate(frame.columns):
+        column = frame.iloc[:, position]
+        if name not in ("id", "episode") or column.dtype != object:
+            continue
+        nested = [not isinstance(v, Hashable) for v in column]
+        if any(nested):
+            row = nested.index(True)
+            raise DemoscrubError(
+                f"{path}: row {row}, column {name!r}: holds a list or record, expected one "
+                "label per row"
+            )
 
 
 def _npz_to_frame(arrays: dict[str, np.ndarray], path: Path) -> pd.DataFrame:
@@ -93,7 +118,7 @@ def _npz_to_frame(arrays: dict[str, np.ndarray], path: Path) -> pd.DataFrame:
             raise DemoscrubError(
                 f"{path}: {kind + 's'!r} holds {values.dtype} values; expected numbers"
             )
-        values = values.reshape(len(values), -1)
+        values = values[:, None] if values.ndim == 1 else values
         names = arrays.get(f"{kind}_names")
         if names is None:
             names = [f"{kind}.{i}" for i in range(values.shape[1])]

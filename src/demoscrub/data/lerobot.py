@@ -34,7 +34,8 @@ from rich.progress import track
 
 from demoscrub.atomic import write_text
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.episodic import assemble, split_keys
+from demoscrub.data.episodic import assemble, listing, split_keys
+from demoscrub.data.io import unreadable
 from demoscrub.errors import DemoscrubError
 
 SUPPORTED_VERSIONS = ("v2.1", "v3.0")
@@ -81,15 +82,23 @@ class LeRobotLayout:
 
     def data_file(self, position: int) -> Path:
         """The parquet file holding the episode at ``position`` in ``episodes``."""
-        chunks_size = int(self.info.get("chunks_size", 1000))
         if isinstance(self.episodes, pa.Table):
             row = self.episodes.slice(position, 1).to_pylist()[0]
-            chunk, file = int(row["data/chunk_index"]), int(row["data/file_index"])
-            return self.root / self.info["data_path"].format(chunk_index=chunk, file_index=file)
-        episode = self.episode_index[position]
-        return self.root / self.info["data_path"].format(
-            episode_chunk=episode // chunks_size, episode_index=episode
-        )
+            fields = {
+                "chunk_index": row["data/chunk_index"],
+                "file_index": row["data/file_index"],
+            }
+        else:
+            episode = self.episode_index[position]
+            chunks_size = self.info.get("chunks_size", 1000)
+            fields = {"episode_chunk": episode // chunks_size, "episode_index": episode}
+        try:
+            return self.root / self.info["data_path"].format(**fields)
+        except (KeyError, IndexError, ValueError, AttributeError, TypeError) as exc:
+            raise DemoscrubError(
+                f"{self.root / 'meta' / 'info.json'}: data_path {self.info['data_path']!r} "
+                f"does not fit the fields {sorted(fields)} of {self.version}: {exc!r}"
+            ) from exc
 
     @property
     def video_keys(self) -> list[str]:
@@ -98,17 +107,86 @@ class LeRobotLayout:
 
 def _read_json(path: Path) -> dict:
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DemoscrubError(f"{path}: cannot be read as JSON: {exc}") from exc
+        value = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise unreadable(path, "JSON", exc) from exc
+    if not isinstance(value, dict):
+        raise DemoscrubError(f"{path}: holds a JSON {type(value).__name__}, expected an object")
+    return value
 
 
 def _read_jsonl(path: Path) -> list[dict]:
+    """The objects of a JSON lines file, blank lines skipped."""
     try:
         lines = path.read_text().splitlines()
-        return [json.loads(line) for line in lines if line.strip()]
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DemoscrubError(f"{path}: cannot be read as JSON lines: {exc}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise unreadable(path, "JSON lines", exc) from exc
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise DemoscrubError(f"{path}: line {number}: not JSON: {exc}") from exc
+        if not isinstance(record, dict):
+            raise DemoscrubError(f"{path}: line {number}: expected a JSON object")
+        records.append(record)
+    return records
+
+
+def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    # Like pandas for tables, pyarrow fails on a damaged file with many exception types.
+    try:
+        return pq.read_table(path, columns=columns)
+    except Exception as exc:
+        raise unreadable(path, "parquet", exc) from exc
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _check_info(info: dict, path: Path) -> None:
+    """Refuse an info.json whose entries that reading relies on have the wrong types."""
+    for key in ("features", "data_path"):
+        if key not in info:
+            raise DemoscrubError(f"{path}: no {key!r} entry")
+    features = info["features"]
+    if not isinstance(features, dict) or not all(isinstance(f, dict) for f in features.values()):
+        raise DemoscrubError(f"{path}: 'features' must map each feature to an object")
+    if not isinstance(info["data_path"], str):
+        raise DemoscrubError(f"{path}: 'data_path' must be a path template (a string)")
+    chunks_size = info.get("chunks_size", 1000)
+    if not _is_count(chunks_size) or chunks_size == 0:
+        raise DemoscrubError(f"{path}: 'chunks_size' {chunks_size!r} is not a positive integer")
+
+
+def _check_records(records: list[dict], path: Path) -> None:
+    seen = set()
+    for record in records:
+        episode, length = record.get("episode_index"), record.get("length")
+        if not (_is_count(episode) and _is_count(length)):
+            raise DemoscrubError(
+                f"{path}: episode record {json.dumps(record)[:80]} lacks a non-negative integer "
+                "'episode_index' and 'length'"
+            )
+        if episode in seen:
+            raise DemoscrubError(f"{path}: episode {episode} is listed more than once")
+        seen.add(episode)
+
+
+def _check_episodes_table(table: pa.Table, columns: list[str], path: Path) -> None:
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise DemoscrubError(f"{path}: episodes metadata lacks column(s) {missing}")
+    for name in columns:
+        column = table.column(name)
+        if not pa.types.is_integer(column.type) or column.null_count:
+            raise DemoscrubError(
+                f"{path}: episodes metadata column {name!r} must hold integers, not "
+                f"{column.type}{' with missing values' if column.null_count else ''}"
+            )
 
 
 def load_layout(root: str | os.PathLike) -> LeRobotLayout:
@@ -124,19 +202,20 @@ def load_layout(root: str | os.PathLike) -> LeRobotLayout:
             f"{info_path}: codebase_version {version!r} is not supported; "
             f"supported: {', '.join(SUPPORTED_VERSIONS)}"
         )
-    for key in ("features", "data_path"):
-        if key not in info:
-            raise DemoscrubError(f"{info_path}: no {key!r} entry")
+    _check_info(info, info_path)
     if version == "v2.1":
         path = root / "meta" / "episodes.jsonl"
         if not path.is_file():
             raise DemoscrubError(f"{root}: no meta/episodes.jsonl")
-        records = sorted(_read_jsonl(path), key=lambda r: r["episode_index"])
+        records = _read_jsonl(path)
+        if not records:
+            raise DemoscrubError(f"{path}: lists no episodes")
+        _check_records(records, path)
+        records.sort(key=lambda r: r["episode_index"])
         return LeRobotLayout(root, info, records)
     files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not files:
         raise DemoscrubError(f"{root}: no meta/episodes/chunk-*/file-*.parquet")
-    table = pa.concat_tables([pq.read_table(f) for f in files])
     needed = [
         "episode_index",
         "data/chunk_index",
@@ -144,9 +223,19 @@ def load_layout(root: str | os.PathLike) -> LeRobotLayout:
         "dataset_from_index",
         "dataset_to_index",
     ]
-    missing = [c for c in needed if c not in table.column_names]
-    if missing:
-        raise DemoscrubError(f"{files[0]}: episodes metadata lacks column(s) {missing}")
+    tables = []
+    for file in files:
+        tables.append(_read_parquet(file))
+        _check_episodes_table(tables[-1], needed, file)
+    try:
+        table = pa.concat_tables(tables)
+    except pa.ArrowException as exc:
+        raise unreadable(root / "meta" / "episodes", "one table", exc) from exc
+    index = table.column("episode_index").to_numpy()
+    if not len(index):
+        raise DemoscrubError(f"{root}: meta/episodes lists no episodes")
+    if len(np.unique(index)) != len(index):
+        raise DemoscrubError(f"{root}: meta/episodes lists an episode_index more than once")
     order = pc.sort_indices(table, sort_keys=[("episode_index", "ascending")])
     return LeRobotLayout(root, info, table.take(order))
 
@@ -170,7 +259,7 @@ def _check_feature(layout: LeRobotLayout, key: str) -> None:
     features = layout.info["features"]
     if key not in features:
         raise DemoscrubError(
-            f"{layout.root}: no feature {key!r}; features are: {', '.join(features)}"
+            f"{layout.root}: no feature {key!r}; features are: {listing(features)}"
         )
     dtype = features[key].get("dtype")
     if dtype in ("image", "video", "string"):
@@ -179,13 +268,16 @@ def _check_feature(layout: LeRobotLayout, key: str) -> None:
         ]
         raise DemoscrubError(
             f"{layout.root}: feature {key!r} holds {dtype}s; demoscrub needs numeric features: "
-            f"{', '.join(numeric)}"
+            f"{listing(numeric)}"
         )
 
 
 def column_matrix(column: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
     """A numeric parquet column (scalars or equal-length lists) as a float matrix [n, m]."""
     array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if array.null_count:
+        row = int(np.flatnonzero(array.is_null().to_numpy(zero_copy_only=False))[0])
+        raise DemoscrubError(f"{where}: row {row} is missing")
     if (
         pa.types.is_list(array.type)
         or pa.types.is_large_list(array.type)
@@ -205,6 +297,8 @@ def column_matrix(column: pa.ChunkedArray | pa.Array, where: str) -> np.ndarray:
         or pa.types.is_boolean(values.type)
     ):
         raise DemoscrubError(f"{where}: values of type {values.type} are not numbers")
+    if values.null_count:
+        raise DemoscrubError(f"{where}: a list holds a missing value")
     flat = values.to_numpy(zero_copy_only=False).astype(np.float64)
     return flat.reshape(len(array), width)
 
@@ -236,10 +330,11 @@ def _episode_tables(
         if path not in cache:
             if not path.is_file():
                 raise DemoscrubError(f"{path}: data file of episode {episode} is missing")
-            try:
-                cache[path] = pq.read_table(path, columns=[*columns, "episode_index", "index"])
-            except (pa.ArrowInvalid, KeyError) as exc:
-                raise DemoscrubError(f"{path}: cannot read columns {columns}: {exc}") from exc
+            cache[path] = _read_parquet(path, [*columns, "episode_index", "index"])
+            for name in ("episode_index", "index"):
+                column = cache[path].column(name)
+                if not pa.types.is_integer(column.type) or column.null_count:
+                    raise DemoscrubError(f"{path}: column {name!r} must hold integers")
         table = cache[path]
         if layout.version == "v3.0":
             row = layout.episodes.slice(position, 1).to_pylist()[0]

@@ -17,7 +17,14 @@ import numpy as np
 
 from demoscrub.atomic import write_text
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.episodic import assemble, is_image, split_keys, step_matrix
+from demoscrub.data.episodic import (
+    assemble,
+    is_image,
+    listing,
+    reading_hdf5,
+    split_keys,
+    step_matrix,
+)
 from demoscrub.errors import DemoscrubError
 
 
@@ -30,18 +37,27 @@ def main_data_path(path: str | os.PathLike) -> Path:
     return file
 
 
-def _episode_ids(handle: h5py.File, file: Path) -> list[int]:
-    ids = sorted(int(m.group(1)) for k in handle if (m := re.fullmatch(r"episode_(\d+)", k)))
-    if not ids:
+def _episodes(handle: h5py.File, file: Path) -> dict[int, str]:
+    """Episode id -> its group's name, ascending."""
+    found: dict[int, str] = {}
+    for key in handle:
+        match = re.fullmatch(r"episode_(\d+)", key)
+        if not match:
+            continue
+        episode = int(match.group(1))
+        if episode in found:
+            raise DemoscrubError(f"{file}: groups {found[episode]} and {key} are one episode")
+        found[episode] = key
+    if not found:
         raise DemoscrubError(f"{file}: no episode_<id> groups; not a Minari data file")
-    return ids
+    return dict(sorted(found.items()))
 
 
 def list_episodes(path: str | os.PathLike) -> list[int]:
     """The episode ids of a Minari data set, ascending."""
     file = main_data_path(path)
-    with h5py.File(file, "r") as handle:
-        return _episode_ids(handle, file)
+    with reading_hdf5(file), h5py.File(file, "r") as handle:
+        return list(_episodes(handle, file))
 
 
 def _leaf_keys(group: h5py.Group) -> list[str]:
@@ -54,31 +70,52 @@ def _leaf_keys(group: h5py.Group) -> list[str]:
 
 def _feature(
     node: h5py.Dataset | h5py.Group, keys: list[str], what: str, prefix: str, where: str
-) -> list[tuple[np.ndarray, list[str]]]:
-    """The chosen parts of an observation or action node as matrices with column names."""
+) -> list[tuple[np.ndarray, str, str]]:
+    """The chosen parts of an observation or action node: ``(values, column name, where)``."""
     if isinstance(node, h5py.Dataset):
         if keys:
             raise DemoscrubError(f"{where}/{what} is one array, not a dict; give no keys for it")
-        selected = [(node, prefix)]
+        selected = [(node, prefix, f"{where}/{what}")]
     else:
         known = _leaf_keys(node)
         if not keys:
-            raise DemoscrubError(f"{where}/{what} is a dict; choose keys from: {', '.join(known)}")
+            raise DemoscrubError(f"{where}/{what} is a dict; choose keys from: {listing(known)}")
         missing = [k for k in keys if k not in known]
         if missing:
             raise DemoscrubError(
-                f"{where}/{what} has no key {missing[0]!r}; keys are: {', '.join(known)}"
+                f"{where}/{what} has no key {missing[0]!r}; keys are: {listing(known)}"
             )
-        selected = [(node[k], f"{prefix}.{k}") for k in keys]
+        selected = [(node[k], f"{prefix}.{k}", f"{where}/{what}/{k}") for k in keys]
     parts = []
-    for dataset, name in selected:
+    for dataset, name, place in selected:
         if is_image(dataset.shape[1:], dataset.dtype):
             raise DemoscrubError(
                 f"{where}/{what}: {name!r} holds images ({dataset.dtype}, {dataset.shape[1:]} "
                 "per step); demoscrub needs low-dimensional observations"
             )
-        parts.append(step_matrix(dataset[()], name))
+        parts.append((dataset[()], name, place))
     return parts
+
+
+def _read_episode(
+    handle: h5py.File, key: str, where: str, keys: list[str], action_keys: list[str]
+) -> tuple[list[tuple[np.ndarray, str, str]], list[tuple[np.ndarray, str, str]]]:
+    """The chosen observation and action arrays of one episode, as stored."""
+    group = handle[key]
+    if not isinstance(group, h5py.Group):
+        raise DemoscrubError(f"{where} is an array, not an episode group")
+    for part in ("observations", "actions"):
+        if not isinstance(group.get(part), (h5py.Group, h5py.Dataset)):
+            raise DemoscrubError(f"{where} has no {part!r}; it holds: {listing(group)}")
+    return (
+        _feature(group["observations"], keys, "observations", "state", where),
+        _feature(group["actions"], action_keys, "actions", "action", where),
+    )
+
+
+def _matrices(parts: list[tuple[np.ndarray, str, str]]) -> tuple[list[np.ndarray], list[str]]:
+    matrices = [step_matrix(values, name, place) for values, name, place in parts]
+    return [m for m, _ in matrices], [n for _, names in matrices for n in names]
 
 
 def read_minari(
@@ -103,44 +140,44 @@ def read_minari(
     file = main_data_path(path)
     keys = split_keys(obs_keys)
     action_keys = split_keys(action_key)
-    with h5py.File(file, "r") as handle:
-        available = _episode_ids(handle, file)
+    with reading_hdf5(file), h5py.File(file, "r") as handle:
+        available = _episodes(handle, file)
         if episodes is None:
-            selected = available
+            selected = list(available)
         else:
             missing = sorted(set(episodes) - set(available))
             if missing:
+                ids = list(available)
                 raise DemoscrubError(
-                    f"{file}: no episode(s) {missing[:5]}; ids are {available[0]}..{available[-1]}"
+                    f"{file}: no episode(s) {missing[:5]}; ids are {ids[0]}..{ids[-1]}"
                 )
             selected = sorted(set(episodes))
-        blocks = []
-        state_names: list[str] = []
-        action_names: list[str] = []
+        stored = []
         for episode in selected:
-            where = f"{file}: episode_{episode}"
-            group = handle[f"episode_{episode}"]
-            for part in ("observations", "actions"):
-                if part not in group:
-                    raise DemoscrubError(f"{where} has no {part!r}; it holds: {', '.join(group)}")
-            observations = _feature(group["observations"], keys, "observations", "state", where)
-            actions = _feature(group["actions"], action_keys, "actions", "action", where)
-            n_steps = {len(m) for m, _ in actions}
-            n_obs = {len(m) for m, _ in observations}
-            if len(n_steps) > 1 or n_obs != {next(iter(n_steps)) + 1}:
-                raise DemoscrubError(
-                    f"{where}: expected one more observation than actions, found "
-                    f"{sorted(n_obs)} observations and {sorted(n_steps)} actions"
-                )
-            state_names = [n for _, names in observations for n in names]
-            action_names = [n for _, names in actions for n in names]
-            blocks.append(
-                (
-                    episode,
-                    np.hstack([m[:-1] for m, _ in observations]),
-                    np.hstack([m for m, _ in actions]),
-                )
+            where = f"{file}: {available[episode]}"
+            parts = _read_episode(handle, available[episode], where, keys, action_keys)
+            stored.append((episode, where, *parts))
+    blocks = []
+    state_names: list[str] = []
+    action_names: list[str] = []
+    for episode, where, stored_observations, stored_actions in stored:
+        observations, episode_state_names = _matrices(stored_observations)
+        actions, episode_action_names = _matrices(stored_actions)
+        n_steps = {len(m) for m in actions}
+        n_obs = {len(m) for m in observations}
+        if len(n_steps) > 1 or n_obs != {next(iter(n_steps)) + 1}:
+            raise DemoscrubError(
+                f"{where}: expected one more observation than actions, found "
+                f"{sorted(n_obs)} observations and {sorted(n_steps)} actions"
             )
+        names = (episode_state_names, episode_action_names)
+        if blocks and names != (state_names, action_names):
+            raise DemoscrubError(
+                f"{where}: has {len(names[0])} state and {len(names[1])} action columns, "
+                f"episode {blocks[0][0]} has {len(state_names)} and {len(action_names)}"
+            )
+        state_names, action_names = names
+        blocks.append((episode, np.hstack([m[:-1] for m in observations]), np.hstack(actions)))
     return assemble(blocks, state_names, action_names, str(file))
 
 
