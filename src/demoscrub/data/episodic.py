@@ -186,15 +186,20 @@ def read_episodic(
     if mask is not None and fmt != "robomimic":
         raise DemoscrubError(f"{path}: filter keys (--mask) exist only in robomimic files")
     if fmt == "robomimic":
-        return robomimic.read_robomimic(
+        demos = robomimic.read_robomimic(
             path, obs_keys, mask=mask, demos=episodes, action_key=action_key or "actions"
         )
-    if fmt == "lerobot":
-        return lerobot.read_lerobot(
+    elif fmt == "lerobot":
+        demos = lerobot.read_lerobot(
             path, obs_keys=obs_keys, action_key=action_key, episodes=episodes
         )
-    if fmt == "minari":
-        return minari.read_minari(path, obs_keys=obs_keys, action_key=action_key, episodes=episodes)
+    elif fmt == "minari":
+        demos = minari.read_minari(
+            path, obs_keys=obs_keys, action_key=action_key, episodes=episodes
+        )
+    if fmt != "table":
+        demos.layout = fmt
+        return demos
     table = read_demoset(path, state_cols=obs_keys, action_cols=action_key)
     if episodes is None:
         return table
