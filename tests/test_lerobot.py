@@ -449,3 +449,12 @@ def test_a_folder_listing_no_episodes_is_refused(tmp_path):
     (root / "meta" / "episodes.jsonl").write_text("\n")
     with pytest.raises(DemoscrubError, match="episodes.jsonl: lists no episodes"):
         read_lerobot(root)
+
+
+def test_episode_metadata_text_that_is_not_utf8_is_refused_at_reading(tmp_path):
+    root = write_v30(tmp_path / "ds")
+    meta = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    pq.write_table(pq.read_table(meta), meta, compression="none")
+    meta.write_bytes(meta.read_bytes().replace(b"push", b"pu\xffh"))
+    with pytest.raises(DemoscrubError, match="file-000.parquet: cannot be read as parquet: .*UTF8"):
+        read_lerobot(root)

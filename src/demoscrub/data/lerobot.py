@@ -136,11 +136,14 @@ def _read_jsonl(path: Path) -> list[dict]:
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
-    # Like pandas for tables, pyarrow fails on a damaged file with many exception types.
+    # pyarrow fails on a damaged file with many exception types, and decodes text only when it
+    # is first used (far from here) unless the table is validated in full now.
     try:
-        return pq.read_table(path, columns=columns)
+        table = pq.read_table(path, columns=columns)
+        table.validate(full=True)
     except Exception as exc:
         raise unreadable(path, "parquet", exc) from exc
+    return table
 
 
 def _is_count(value: object) -> bool:
