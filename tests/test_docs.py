@@ -30,6 +30,8 @@ import pytest
 from click.testing import CliRunner
 
 from demoscrub.cli.main import cli
+from demoscrub.data.demoset import DemoSet
+from demoscrub.data.io import write_demoset
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -41,13 +43,7 @@ NOT_RUN = {
 }
 
 #: Commands that fail because of a bug in the command line (not in the documents), with the bug.
-CLI_BUGS = {
-    "demoscrub clean ~/.minari/datasets/cartpole/random-v0 ref.csv --out kept_episodes.json":
-        "a reference table cannot match an episodic training set: columns are matched by name, "
-        "the Minari reader names them state[i] and action[i], a table's state and action columns "
-        "must match state.* and action.*, and --state-cols/--action-cols are refused for a Minari "
-        "TRAIN",
-}
+CLI_BUGS: dict[str, str] = {}
 
 #: Options whose value is a file or folder the command must have written.
 OUTPUT_OPTIONS = ("--out", "--removed", "--episodes-csv", "--figure", "--render", "--out-dataset")
@@ -146,7 +142,16 @@ def inside(folder: Path) -> Iterator[None]:
 
 def prepare(folder: Path) -> Path:
     """The files the documents start from, under the names they use."""
-    train, _, _ = fixtures.write_tables(folder)
+    train, reference, _ = fixtures.write_tables(folder)
+    # A reference table for a Minari set carries the names the Minari reader gives its columns.
+    write_demoset(
+        DemoSet(
+            reference.states, reference.actions,
+            [f"state[{i}]" for i in range(reference.state_dim)],
+            [f"action[{i}]" for i in range(reference.action_dim)],
+        ),
+        folder / "minari_ref.csv",
+    )
     fixtures.write_robomimic(folder / "low_dim.hdf5")
     # 206 episodes, as PushT has; one training episode in ten (2, 12, ...) careless.
     pusht, _, _, _ = fixtures.task_sets(n_train=1030, bad_frac=0.0)

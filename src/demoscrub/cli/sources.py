@@ -3,6 +3,7 @@ decided back in the form of that layout (shell code shared by the core commands)
 
 from __future__ import annotations
 
+import glob
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,10 +152,16 @@ def load_sets(
         mask=train_mask,
         episodes=_episode_list(train_episodes, fmt),
     )
+    ref_keys, ref_action = obs_keys, action_key
+    if ref_fmt == "table" and fmt != "table":
+        # A reference table for an episodic data set holds the data set's own column names
+        # (e.g. state[0], action[2]): matched exactly, as every set is matched, by name.
+        ref_keys = [glob.escape(n) for n in train.state_names]
+        ref_action = [glob.escape(n) for n in train.action_names]
     reference = read_episodic(
         ref_source,
-        obs_keys=obs_keys,
-        action_key=action_key,
+        obs_keys=ref_keys,
+        action_key=ref_action,
         mask=ref_mask,
         episodes=_episode_list(ref_episodes, ref_fmt),
     )

@@ -146,6 +146,13 @@ def _check_lengths(columns: dict[str, np.ndarray], path: Path) -> None:
         raise DemoscrubError(f"{path}: arrays have different lengths {sorted(lengths)}")
 
 
+def _expected(patterns, default: str, option: str) -> str:
+    if patterns is None:
+        return f"{default!r} or {option}"
+    shown = _split_patterns(patterns, default)
+    return ", ".join(repr(p) for p in shown[:4]) + (" ..." if len(shown) > 4 else "")
+
+
 def frame_to_demoset(
     frame: pd.DataFrame,
     source: str,
@@ -171,13 +178,13 @@ def frame_to_demoset(
         )
     if not state_names:
         raise DemoscrubError(
-            f"{source}: no state columns (expected columns named 'state.*' or --state-cols); "
-            f"columns are {columns[:8]}"
+            f"{source}: no state columns (expected columns named "
+            f"{_expected(state_cols, 'state.*', '--state-cols')}); columns are {columns[:8]}"
         )
     if not action_names:
         raise DemoscrubError(
-            f"{source}: no action columns (expected columns named 'action.*' or --action-cols); "
-            f"columns are {columns[:8]}"
+            f"{source}: no action columns (expected columns named "
+            f"{_expected(action_cols, 'action.*', '--action-cols')}); columns are {columns[:8]}"
         )
     if len(frame) < 2:
         raise DemoscrubError(f"{source}: {len(frame)} demonstration(s); at least 2 are needed")
