@@ -20,13 +20,13 @@ import time
 import pandas as pd
 
 from demoscrub.atomic import atomic_path
-from demoscrub.benchmark.detection import (
+from demoscrub.experiments.detection import (
     STUDY_DETECTORS,
     detector_table,
     influence_explanation,
     synthetic_table,
 )
-from demoscrub.benchmark.generator import MISLEADING_SHARES, REGIMES
+from demoscrub.experiments.generator import MISLEADING_SHARES, REGIMES
 from demoscrub.report.figures import detectors_figure
 
 

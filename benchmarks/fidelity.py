@@ -16,8 +16,8 @@ import time
 import numpy as np
 from scipy.stats import spearmanr
 
-from demoscrub.benchmark.synthetic import synthetic_sets
-from demoscrub.influence.validation import leave_one_out_changes
+from demoscrub.experiments.leave_one_out import leave_one_out_changes
+from demoscrub.experiments.synthetic import synthetic_sets
 from demoscrub.pipeline import compute_influence, fit_policy
 
 

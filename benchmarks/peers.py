@@ -229,7 +229,7 @@ def agreement(values: np.ndarray, exact: np.ndarray) -> dict:
 
 def prepare(folder: Path, policy: str, n: int, max_iter: int, threads: int) -> dict:
     """Derive the policy once, and the exact reference influences, into ``folder``."""
-    from demoscrub.benchmark.generator import generate_benchmark
+    from demoscrub.experiments.generator import generate_benchmark
     from demoscrub.influence.functional import FlatPolicy
     from demoscrub.influence.scores import influence_scores
     from demoscrub.pipeline import fit_policy

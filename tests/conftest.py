@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from demoscrub.benchmark.synthetic import synthetic_sets as make_sets
+from demoscrub.experiments.synthetic import synthetic_sets as make_sets
 
 
 @pytest.fixture

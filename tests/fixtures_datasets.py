@@ -1,6 +1,6 @@
 """Small data sets in every layout demoscrub reads, under the names the documentation uses.
 
-One generated task (``demoscrub.benchmark.synthetic``: 4 states, 3 actions, 10 % misleading)
+One generated task (``demoscrub.experiments.synthetic``: 4 states, 3 actions, 10 % misleading)
 fills the tables and the LeRobot and Minari folders, so a reference table fits every training
 layout. The robomimic file is the one ``test_cli_datasets`` builds, with robomimic's own key names
 (``robot0_eef_pos``, ``mask/better``, ``mask/worse_okay``).
@@ -19,9 +19,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from test_cli_datasets import robomimic_with_bad_operator
 
-from demoscrub.benchmark.synthetic import synthetic_sets
 from demoscrub.data.demoset import DemoSet
 from demoscrub.data.io import write_demoset
+from demoscrub.experiments.synthetic import synthetic_sets
 from demoscrub.nao.limits import JOINT_NAMES
 
 OPENPOSE_FRAMES = Path(__file__).parent / "data" / "openpose" / "body25"

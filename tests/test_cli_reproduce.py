@@ -7,7 +7,7 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from demoscrub.cli.reproduce import reproduce
+from demoscrub.cli.experiments import reproduce
 from demoscrub.errors import DemoscrubError
 
 

@@ -8,12 +8,12 @@ import torch
 from conftest import make_sets
 from test_detectors_residual import least_squares_losses
 
-from demoscrub.benchmark.detection import detection_quality
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual, fold_assignment
 from demoscrub.detectors.refit import refit_residual, trimmed_rows
 from demoscrub.detectors.residual import outlier_tolerance
 from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.detection import detection_quality
 from demoscrub.pipeline import fit_policy
 
 

@@ -7,9 +7,9 @@ import torch
 from conftest import make_sets
 from test_detectors_residual import least_squares_losses
 
-from demoscrub.benchmark.detection import detection_quality
 from demoscrub.detectors.refit import RefitOptions, refit_residual, trimmed_rows
 from demoscrub.detectors.residual import outlier_tolerance, residual
+from demoscrub.experiments.detection import detection_quality
 from demoscrub.pipeline import fit_policy
 
 

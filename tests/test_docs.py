@@ -53,7 +53,7 @@ EXTRAS = {
     "photo.jpg": ("mediapipe", "cv2", "skimage"),
     "sim-nao": ("qi",),
     "tcp://": ("qi",),
-    "demoscrub.nao.bridge": ("qi",),
+    "demoscrub.robot.bridge": ("qi",),
     "webcam:": ("cv2",),
 }
 

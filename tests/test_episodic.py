@@ -11,15 +11,12 @@ import pyarrow.parquet as pq
 import pytest
 
 from demoscrub.data.episodic import (
-    assemble,
     detect_format,
     episode_table,
-    is_image,
     plot_episode_influence,
     read_episodic,
-    split_keys,
-    step_matrix,
 )
+from demoscrub.data.steps import assemble, is_image, split_keys, step_matrix
 from demoscrub.errors import DemoscrubError
 
 

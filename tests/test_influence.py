@@ -7,10 +7,10 @@ import pytest
 import torch
 from conftest import make_sets
 
+from demoscrub.experiments.leave_one_out import leave_one_out_changes
 from demoscrub.influence.curvature import Curvature
 from demoscrub.influence.functional import FlatPolicy
 from demoscrub.influence.scores import directional_losses, mean_gradient, solve
-from demoscrub.influence.validation import leave_one_out_changes
 from demoscrub.pipeline import compute_influence, fit_policy
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from demoscrub.benchmark import experiments as ex
-from demoscrub.benchmark.generator import MISLEADING_SHARES, NaoBenchmark, generate_benchmark
+from demoscrub.experiments import paper as ex
+from demoscrub.experiments.generator import MISLEADING_SHARES, NaoBenchmark, generate_benchmark
 from demoscrub.report import pages
 
 TINY = ex.Settings(small=True, base_iter=20, refit_iter=3, fidelity_size=5, fidelity_iter=3,

@@ -11,16 +11,9 @@ import pandas as pd
 from demoscrub.atomic import all_or_nothing
 from demoscrub.cli.options import Finite
 from demoscrub.cli.paths import Command, Input, Output
-from demoscrub.cli.sources import (
-    check_out_suffix,
-    dataset_options,
-    load_set,
-    load_sets,
-    write_decision,
-)
+from demoscrub.cli.sources import dataset_options, load_set, load_sets
 from demoscrub.data.checks import check_trainable, implausible_warning
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
 from demoscrub.influence import distributed
 from demoscrub.influence.curvature import CURVATURES
@@ -569,7 +562,7 @@ def clean(
         raise DemoscrubError(
             "--out is required (or --in-place for robomimic, --out-dataset for LeRobot)"
         )
-    from demoscrub.data.episodic import detect_format
+    from demoscrub.data.episodic import check_out_suffix, detect_format
 
     fmt = detect_format(train_path)
     check_out_suffix(fmt, out)
@@ -613,9 +606,8 @@ def clean(
         quiet=quiet,
         detector_options=options,
     )
-    from demoscrub.data.episodic import episode_table, plot_episode_influence
+    from demoscrub.data.episodic import episode_table, plot_episode_influence, write_decision
 
-    written = [] if sets.fmt != "table" else [out]
     with all_or_nothing() as staging:
         if removed_path:
             _write_frame(removal_log(data, outcome), staging.file(removed_path))
@@ -625,22 +617,20 @@ def clean(
                 _write_frame(table, staging.file(episodes_csv))
             if figure_path:
                 plot_episode_influence(table, staging.file(figure_path))
-        if sets.fmt == "table":
-            write_demoset(outcome.improved(data), staging.file(out))
-        else:
-            # Last: with --in-place it replaces TRAIN, once everything else has been written.
-            written += write_decision(
-                sets,
-                outcome.kept_rows,
-                staging,
-                out,
-                in_place=in_place,
-                mask_name=mask_name,
-                out_dataset=out_dataset,
-            )
+        # Last: with --in-place it replaces TRAIN, once everything else has been written.
+        written = write_decision(
+            train_path,
+            data,
+            outcome.kept_rows,
+            staging,
+            out,
+            in_place=in_place,
+            mask_name=mask_name,
+            out_dataset=out_dataset,
+        )
     written += [p for p in (removed_path, episodes_csv, figure_path) if p]
     h = outcome.handling
-    unit = "episodes" if group_by else "demonstrations"
+    unit = "episodes" if outcome.group_labels is not None else "demonstrations"
     n_removed_rows = int((~outcome.kept_rows).sum())
     summary = {
         "written": written,

@@ -48,18 +48,18 @@ def cli() -> None:
 
 
 def _register() -> None:
-    from demoscrub.cli import benchmark, core, record, reproduce, robot
+    from demoscrub.cli import core, experiments, record, robot
 
     for command in (
         core.train,
         core.influence,
         core.clean,
         core.evaluate,
-        benchmark.benchmark,
+        experiments.benchmark,
         record.record,
         robot.imitate_command,
         robot.sim_nao_command,
-        reproduce.reproduce,
+        experiments.reproduce,
     ):
         cli.add_command(command)
 

@@ -14,9 +14,9 @@ from demoscrub.cli.paths import Command, Input, Output
 from demoscrub.cli.signals import Terminated
 from demoscrub.data.io import TABLE_SUFFIXES, write_demoset
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.sources import Frame, open_source
 from demoscrub.progress import Bar, progress_bar
-from demoscrub.recording import read_angles, record_demonstrations, robot_angles
+from demoscrub.robot.perception.sources import Frame, open_source
+from demoscrub.robot.recording import read_angles, record_demonstrations, robot_angles
 
 #: Skipped frames listed one per line before the rest are only counted.
 LISTED_SKIPS = 20
@@ -57,7 +57,7 @@ def record(source, angles_path, robot_url, out, episode, min_confidence, quiet):
             angles_for = stack.enter_context(robot_angles(robot_url))
         estimate = None
         if not frames.gives_keypoints:
-            from demoscrub.perception.mediapipe_pose import MediaPipePose
+            from demoscrub.robot.perception.mediapipe_pose import MediaPipePose
 
             estimator = MediaPipePose(static_image_mode=not frames.continuous)
             estimate = stack.enter_context(estimator).estimate

@@ -18,12 +18,12 @@ from demoscrub.atomic import atomic_path
 from demoscrub.cli.options import Finite
 from demoscrub.cli.paths import Command, Input, Output
 from demoscrub.cli.signals import Terminated
-from demoscrub.imitation import STOP_SIGNALS, FrameOutcome, imitate, robot_policy
-from demoscrub.nao.bridge import NaoBridge
-from demoscrub.nao.sim import SimulatedMotion, SimulatedRobot, posture_changes, serve
-from demoscrub.perception.keypoints import Keypoints
-from demoscrub.perception.sources import Frame, open_source
+from demoscrub.nao.keypoints import Keypoints
 from demoscrub.progress import progress_bar
+from demoscrub.robot.bridge import NaoBridge
+from demoscrub.robot.imitation import STOP_SIGNALS, FrameOutcome, imitate, robot_policy
+from demoscrub.robot.perception.sources import Frame, open_source
+from demoscrub.robot.sim import SimulatedMotion, SimulatedRobot, posture_changes, serve
 
 #: Held frames explained one per line before the rest are only counted.
 LISTED_HOLDS = 20
@@ -95,7 +95,7 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
             robot = stack.enter_context(NaoBridge(robot_url, timeout=timeout))
         estimate = None
         if not frames.gives_keypoints:
-            from demoscrub.perception.mediapipe_pose import MediaPipePose
+            from demoscrub.robot.perception.mediapipe_pose import MediaPipePose
 
             estimator = MediaPipePose(static_image_mode=not frames.continuous)
             estimate = stack.enter_context(estimator).estimate
@@ -110,7 +110,7 @@ def imitate_command(policy_path, source, robot_url, speed, max_delta, min_confid
     if result.interrupted and not terminated:
         click.echo("stopped by Ctrl-C; the robot rested", err=True)
     if render_path is not None:
-        from demoscrub.nao import render
+        from demoscrub.robot import render
 
         if animate and not animation:
             click.echo(f"no frames to animate: {render_path} not written", err=True)
@@ -158,7 +158,7 @@ def sim_nao_command(port, host, render_dir, render_every):
         if render_dir is None:
             while True:
                 time.sleep(3600)
-        from demoscrub.nao.render import write_png
+        from demoscrub.robot.render import write_png
 
         for index, (seconds, pose) in enumerate(posture_changes(motion, render_every)):
             snapshot = render_dir / f"posture_{index:06d}.png"

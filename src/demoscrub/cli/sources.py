@@ -9,9 +9,7 @@ from pathlib import Path
 
 import click
 import numpy as np
-import pandas as pd
 
-from demoscrub.atomic import Staging
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
 
@@ -174,77 +172,3 @@ def load_sets(
             )
     reference = train.check_compatible(reference)
     return Sets(train, reference, fmt, str(train_path))
-
-
-def write_decision(
-    sets: Sets,
-    kept_rows: np.ndarray,
-    staging: Staging,
-    out: str | None,
-    *,
-    in_place: bool,
-    mask_name: str,
-    out_dataset: str | None,
-) -> list[str]:
-    """Write the kept/removed episodes in the data set's own form through ``staging`` (robomimic
-    ``in_place`` replaces TRAIN itself, atomically, and must come last); returns what was
-    written."""
-    from demoscrub.data import lerobot, minari, robomimic
-
-    train = sets.train
-    episodes = np.asarray(train.episodes)
-    kept = _unique_in_order(episodes[kept_rows])
-    removed = [e for e in _unique_in_order(episodes) if e not in set(kept)]
-    written = []
-    if sets.fmt == "robomimic":
-        robomimic.write_robomimic_mask(
-            sets.train_path,
-            None if in_place else staging.file(out),
-            mask_name,
-            [str(e) for e in kept],
-            in_place=in_place,
-        )
-        target = sets.train_path if in_place else out
-        written.append(f"{target} (filter key mask/{mask_name}: {len(kept)} demos)")
-    elif sets.fmt == "lerobot":
-        if out and not removed:
-            written.append(f"nothing to {out}: no episode to delete")
-        elif out:
-            command = lerobot.write_lerobot_removal(
-                sets.train_path, [int(e) for e in removed], staging.file(out)
-            )
-            written.append(f"{out} (episodes to delete; run: {command})")
-        if out_dataset:
-            lerobot.write_lerobot_without(
-                sets.train_path, [int(e) for e in removed], staging.folder(out_dataset)
-            )
-            written.append(f"{out_dataset} (new data set without {len(removed)} episodes)")
-    elif sets.fmt == "minari":
-        minari.write_kept_episodes(sets.train_path, [int(e) for e in kept], staging.file(out))
-        written.append(f"{out} (kept episode ids)")
-    return written
-
-
-def _unique_in_order(values: np.ndarray) -> list:
-    return [v.item() if hasattr(v, "item") else v for v in pd.unique(np.asarray(values))]
-
-
-#: The suffixes ``clean --out`` may have for each layout.
-OUT_SUFFIXES = {
-    "table": (".csv", ".parquet", ".pq", ".npz"),
-    "robomimic": (".hdf5", ".h5"),
-    "lerobot": (".json",),
-    "minari": (".json",),
-}
-
-
-def check_out_suffix(fmt: str, out: str | None) -> None:
-    """Refuse a ``clean --out`` whose suffix the layout's writer cannot write, before any work."""
-    if out is None:
-        return
-    suffix = Path(out).suffix.lower()
-    if suffix not in OUT_SUFFIXES[fmt]:
-        raise DemoscrubError(
-            f"--out {out}: a {fmt} result is written as {' or '.join(OUT_SUFFIXES[fmt])}, "
-            f"not {suffix or '(no suffix)'!r}"
-        )

@@ -7,9 +7,7 @@ demonstration can be traced back to its place in the original file.
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import h5py
@@ -17,101 +15,14 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from demoscrub.atomic import atomic_path
+from demoscrub.atomic import Staging, atomic_path
+from demoscrub.data import lerobot, minari, robomimic
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.io import TABLE_SUFFIXES, read_demoset, unreadable
+from demoscrub.data.io import TABLE_SUFFIXES, read_demoset, write_demoset
+from demoscrub.data.steps import reading_hdf5
 from demoscrub.errors import DemoscrubError
 
-FORMATS = ("robomimic", "lerobot", "minari", "table")
 HDF5_SUFFIXES = (".hdf5", ".h5")
-
-
-def split_keys(keys: str | list[str] | tuple[str, ...] | None) -> list[str]:
-    """Keys given as ``"a,b"`` (the command line) or as a sequence, in order, blanks dropped."""
-    if keys is None:
-        return []
-    if isinstance(keys, str):
-        keys = keys.split(",")
-    return [k.strip() for k in keys if k.strip()]
-
-
-def is_image(step_shape: tuple[int, ...], dtype: np.dtype) -> bool:
-    """Whether a feature of this per-step shape and dtype is an image (H x W x C or uint8 H x W)."""
-    return len(step_shape) >= 3 or (np.dtype(dtype) == np.uint8 and len(step_shape) >= 2)
-
-
-@contextlib.contextmanager
-def reading_hdf5(path: Path) -> Iterator[None]:
-    """Turn what h5py raises for a damaged file inside the block into one error naming it.
-
-    Damage makes h5py fail with OSError, RuntimeError, KeyError, ValueError or TypeError,
-    depending on which structure it hit and on the first access that touches it; the block
-    should only find its way through the file and read arrays, so that none of these is ours.
-    """
-    try:
-        yield
-    except DemoscrubError:
-        raise
-    except Exception as exc:
-        raise unreadable(path, "HDF5", exc) from exc
-
-
-def shown(name: str) -> str:
-    """A name read from a file, quoted if it holds a line break or other control character so
-    that a message stays on one line."""
-    return name if name.isprintable() else repr(name)
-
-
-def listing(names: Iterable[str]) -> str:
-    """Names read from a file, comma-separated, each :func:`shown`."""
-    return ", ".join(shown(n) for n in names)
-
-
-def step_matrix(values: np.ndarray, name: str, where: str) -> tuple[np.ndarray, list[str]]:
-    """A per-step feature [T, ...] as a float matrix [T, m] and one column name per entry.
-
-    Scalars are named ``name``, vectors ``name[i]`` and small matrices (e.g. rotations)
-    ``name[i,j]``, flattened row-major. ``where`` names the array in messages.
-    """
-    values = np.asarray(values)
-    if values.ndim == 0:
-        raise DemoscrubError(f"{where}: a single value, expected one row per step")
-    if values.dtype.kind not in "biuf":
-        raise DemoscrubError(f"{where}: values of type {values.dtype} are not numbers")
-    step_shape = values.shape[1:]
-    matrix = values.reshape(len(values), int(np.prod(step_shape))).astype(np.float64)
-    if not step_shape:
-        return matrix, [name]
-    names = [f"{name}[{','.join(map(str, index))}]" for index in np.ndindex(*step_shape)]
-    return matrix, names
-
-
-def episode_ids(episode: object, n_steps: int) -> list[str]:
-    """Identifiers ``"<episode>:<step>"`` for the steps of one episode."""
-    return [f"{episode}:{step}" for step in range(n_steps)]
-
-
-def assemble(
-    blocks: list[tuple[object, np.ndarray, np.ndarray]],
-    state_names: list[str],
-    action_names: list[str],
-    source: str,
-) -> DemoSet:
-    """One DemoSet from ``(episode, states [T, d], actions [T, k])`` blocks, in the given order."""
-    if not blocks:
-        raise DemoscrubError(f"{source}: no episodes selected")
-    episodes = np.concatenate([np.full(len(s), e, dtype=object) for e, s, _ in blocks])
-    if all(isinstance(e, (int, np.integer)) for e, _, _ in blocks):
-        episodes = episodes.astype(np.int64)
-    return DemoSet(
-        states=np.concatenate([s for _, s, _ in blocks]),
-        actions=np.concatenate([a for _, _, a in blocks]),
-        state_names=state_names,
-        action_names=action_names,
-        ids=np.array([i for e, s, _ in blocks for i in episode_ids(e, len(s))]),
-        episodes=episodes,
-        source=source,
-    )
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -179,9 +90,6 @@ def read_episodic(
         Episodes to keep: demo names (robomimic), episode indices (LeRobot, Minari) or values of
         the ``episode`` column (table).
     """
-    # The format modules import the helpers above, so they are imported here, not at the top.
-    from demoscrub.data import lerobot, minari, robomimic
-
     fmt = detect_format(path)
     if mask is not None and fmt != "robomimic":
         raise DemoscrubError(f"{path}: filter keys (--mask) exist only in robomimic files")
@@ -279,3 +187,81 @@ def plot_episode_influence(table: pd.DataFrame, path: str | os.PathLike) -> None
     axes.legend()
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=120)
+
+
+def write_decision(
+    path: str | os.PathLike,
+    train: DemoSet,
+    kept_rows: np.ndarray,
+    staging: Staging,
+    out: str | None,
+    *,
+    in_place: bool = False,
+    mask_name: str = "demoscrub_kept",
+    out_dataset: str | None = None,
+) -> list[str]:
+    """Write what is kept of the set at ``path`` (read as ``train``) in the set's own form,
+    through ``staging``: a table holds the kept rows; a robomimic file gets a filter key
+    (``in_place`` adds it to ``path`` itself, atomically, so it must come last); a LeRobot data
+    set a removal file and a new folder; a Minari data set the kept ids. Returns what was
+    written."""
+    fmt = train.layout
+    if fmt == "table":
+        write_demoset(train.subset(kept_rows), staging.file(out))
+        return [str(out)]
+    episodes = np.asarray(train.episodes)
+    kept = _unique_in_order(episodes[kept_rows])
+    removed = [e for e in _unique_in_order(episodes) if e not in set(kept)]
+    written = []
+    if fmt == "robomimic":
+        robomimic.write_robomimic_mask(
+            path,
+            None if in_place else staging.file(out),
+            mask_name,
+            [str(e) for e in kept],
+            in_place=in_place,
+        )
+        target = path if in_place else out
+        written.append(f"{target} (filter key mask/{mask_name}: {len(kept)} demos)")
+    elif fmt == "lerobot":
+        if out and not removed:
+            written.append(f"nothing to {out}: no episode to delete")
+        elif out:
+            command = lerobot.write_lerobot_removal(
+                path, [int(e) for e in removed], staging.file(out)
+            )
+            written.append(f"{out} (episodes to delete; run: {command})")
+        if out_dataset:
+            lerobot.write_lerobot_without(
+                path, [int(e) for e in removed], staging.folder(out_dataset)
+            )
+            written.append(f"{out_dataset} (new data set without {len(removed)} episodes)")
+    elif fmt == "minari":
+        minari.write_kept_episodes(path, [int(e) for e in kept], staging.file(out))
+        written.append(f"{out} (kept episode ids)")
+    return written
+
+
+def _unique_in_order(values: np.ndarray) -> list:
+    return [v.item() if hasattr(v, "item") else v for v in pd.unique(np.asarray(values))]
+
+
+#: The suffixes ``clean --out`` may have for each layout.
+OUT_SUFFIXES = {
+    "table": (".csv", ".parquet", ".pq", ".npz"),
+    "robomimic": (".hdf5", ".h5"),
+    "lerobot": (".json",),
+    "minari": (".json",),
+}
+
+
+def check_out_suffix(fmt: str, out: str | None) -> None:
+    """Refuse a ``clean --out`` whose suffix the layout's writer cannot write, before any work."""
+    if out is None:
+        return
+    suffix = Path(out).suffix.lower()
+    if suffix not in OUT_SUFFIXES[fmt]:
+        raise DemoscrubError(
+            f"--out {out}: a {fmt} result is written as {' or '.join(OUT_SUFFIXES[fmt])}, "
+            f"not {suffix or '(no suffix)'!r}"
+        )

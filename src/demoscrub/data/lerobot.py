@@ -34,8 +34,8 @@ from rich.progress import track
 
 from demoscrub.atomic import write_text
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.episodic import assemble, listing, split_keys
 from demoscrub.data.io import unreadable
+from demoscrub.data.steps import assemble, listing, split_keys
 from demoscrub.errors import DemoscrubError
 
 SUPPORTED_VERSIONS = ("v2.1", "v3.0")

@@ -17,7 +17,7 @@ import numpy as np
 
 from demoscrub.atomic import write_text
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.episodic import (
+from demoscrub.data.steps import (
     assemble,
     is_image,
     listing,

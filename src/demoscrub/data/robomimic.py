@@ -20,7 +20,7 @@ import numpy as np
 
 from demoscrub.atomic import atomic_path
 from demoscrub.data.demoset import DemoSet
-from demoscrub.data.episodic import (
+from demoscrub.data.steps import (
     assemble,
     is_image,
     listing,

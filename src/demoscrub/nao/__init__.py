@@ -1,4 +1,6 @@
-"""The Nao robot: arm joint limits and kinematics (pure functions), and the ways to drive it."""
+"""The Nao imitation task's model (pure functions, no I/O): the arm's joints, limits and forward
+kinematics, and the performer's key joints the policy's state is built from. Driving a robot is
+:mod:`demoscrub.robot`'s."""
 
 from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics, inverse_kinematics
 from demoscrub.nao.limits import (

@@ -11,8 +11,8 @@ from __future__ import annotations
 import torch
 
 from demoscrub.errors import DemoscrubError
+from demoscrub.nao.keypoints import STATE_NAMES
 from demoscrub.nao.limits import JOINT_NAMES
-from demoscrub.perception.keypoints import STATE_NAMES
 from demoscrub.policies.models import POLICIES, ConvNetPolicy
 
 # The key-joint layout shared with perception and the benchmark, and the Nao's action order.

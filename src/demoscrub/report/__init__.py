@@ -27,10 +27,10 @@ import torch
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 
-from demoscrub.benchmark.experiments import FULL, QUICK, Settings, run_regime
-from demoscrub.benchmark.generator import REGIMES, generate_benchmark
 from demoscrub.detectors.registry import DEFAULT_DETECTOR, DETECTORS
 from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.generator import REGIMES, generate_benchmark
+from demoscrub.experiments.paper import FULL, QUICK, Settings, run_regime
 from demoscrub.policies.models import POLICIES
 from demoscrub.policies.nao_imitation import NaoImitationPolicy
 from demoscrub.progress import Bar, progress_bar
@@ -86,8 +86,8 @@ def reproduce(
 
 
 def detector_study_available() -> bool:
-    """Whether issue 4's detection study (:mod:`demoscrub.benchmark.detection`) is installed."""
-    return importlib.util.find_spec("demoscrub.benchmark.detection") is not None
+    """Whether issue 4's detection study (:mod:`demoscrub.experiments.detection`) is installed."""
+    return importlib.util.find_spec("demoscrub.experiments.detection") is not None
 
 
 @dataclass
@@ -111,7 +111,7 @@ def run_regimes(
     quiet: bool = False,
     workers: int | None = None,
 ) -> Runs:
-    """:func:`~demoscrub.benchmark.experiments.run_regime` and the figures for each regime, and
+    """:func:`~demoscrub.experiments.paper.run_regime` and the figures for each regime, and
     with ``detector_study`` the detectors table of each regime, in parallel processes when there
     are cores for them."""
     jobs = [("regime", regime) for regime in regimes]
@@ -154,7 +154,7 @@ def _detector_rows(regime: str, seed: int, policy: str, progress) -> pd.DataFram
     """Issue 4's detectors x corruption levels table for one regime, on the small sets: its
     trainings are full derivations, which the full-size sets would make a matter of many
     minutes."""
-    from demoscrub.benchmark.detection import detector_table
+    from demoscrub.experiments.detection import detector_table
 
     with progress(f"{regime}: detector study (small sets)", 1) as bar:
         table = detector_table(regimes=(regime,), small=True, seed=seed, policy=policy)

@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from demoscrub.nao.render import draw_nao, draw_performer
-from demoscrub.perception.keypoints import ARM_JOINTS
+from demoscrub.nao.keypoints import ARM_JOINTS
+from demoscrub.robot.render import draw_nao, draw_performer
 
 NORMAL_COLOUR, MISLEADING_COLOUR = "0.55", "tab:red"
 STAGE_COLOURS = {"before": "tab:gray", "after": "tab:blue", "oracle": "tab:green"}

@@ -574,7 +574,7 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
         blocks += [
             Heading("Detectors x regimes x corruption levels"),
             Table(formatted_study(detector_table), "The detection study of "
-                  "demoscrub.benchmark.detection.detector_table, run on the small sets (720 "
+                  "demoscrub.experiments.detection.detector_table, run on the small sets (720 "
                   "training demonstrations) because its trainings are full derivations: "
                   "AUROC and average precision of each detector, Algorithm 1 at alpha 0.10 on "
                   "its scores, and the test PCR before, after and for the oracle."),
@@ -584,7 +584,7 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
         ]
     elif meta.get("detector_study") == "skipped":
         blocks.append(Paragraph("The detectors x regimes x corruption levels table "
-                                "(demoscrub.benchmark.detection) is part of the full run, not "
+                                "(demoscrub.experiments.detection) is part of the full run, not "
                                 "of --quick."))
     blocks += [
         Heading("Derivations and influence computations"),

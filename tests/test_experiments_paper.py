@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 import torch
 
-from demoscrub.benchmark import experiments as ex
-from demoscrub.benchmark.generator import MISLEADING_SHARES, NaoBenchmark, generate_benchmark
 from demoscrub.data.demoset import DemoSet
+from demoscrub.experiments import paper as ex
+from demoscrub.experiments.generator import MISLEADING_SHARES, NaoBenchmark, generate_benchmark
 from demoscrub.handling import algorithm1
 from demoscrub.pipeline import compute_influence
 

@@ -13,9 +13,9 @@ from click.testing import CliRunner
 
 from demoscrub.cli.main import cli
 from demoscrub.errors import DemoscrubError
-from demoscrub.nao.bridge import NaoBridge, RobotConnectionError, normalize_url, require_qi
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES
-from demoscrub.nao.sim import STAND_INIT, SimulatedMotion, serve
+from demoscrub.robot.bridge import NaoBridge, RobotConnectionError, normalize_url, require_qi
+from demoscrub.robot.sim import STAND_INIT, SimulatedMotion, serve
 
 
 def _has_qi() -> bool:
@@ -161,7 +161,7 @@ def test_a_server_that_is_not_naoqi_is_reported_within_seconds_whatever_the_time
 def test_imitate_reports_a_server_that_is_not_naoqi_in_one_line_within_seconds(
     not_naoqi, tmp_path
 ):
-    from test_imitation import ARMS_OUT, write_openpose, write_policy
+    from test_robot_imitation import ARMS_OUT, write_openpose, write_policy
 
     write_openpose(tmp_path / "clip", [ARMS_OUT])
     write_policy(tmp_path / "policy.pt", STAND_INIT)

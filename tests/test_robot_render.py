@@ -6,10 +6,10 @@ import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
+from demoscrub.nao.keypoints import Keypoints
 from demoscrub.nao.kinematics import forward_kinematics
-from demoscrub.nao.render import draw_nao, draw_performer, posture_figure, write_gif, write_png
-from demoscrub.nao.sim import CROUCH, STAND_INIT
-from demoscrub.perception.keypoints import Keypoints
+from demoscrub.robot.render import draw_nao, draw_performer, posture_figure, write_gif, write_png
+from demoscrub.robot.sim import CROUCH, STAND_INIT
 
 ARMS_UP = np.array([-1.5, 0.2, 0.0, -0.3, -1.5, -0.2, 0.0, 0.3])
 NAMES = ("LShoulder", "RShoulder", "LElbow", "RElbow", "LWrist", "RWrist")

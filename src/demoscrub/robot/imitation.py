@@ -1,7 +1,7 @@
 """The imitation loop: frames -> key joints -> policy (and its limiting filter) -> safety -> robot.
 
 :func:`plan_frame` is the decision for one frame, free of I/O; :func:`imitate` runs it frame by
-frame against a :class:`~demoscrub.nao.bridge.Robot` and handles the robot's stiffness: wake up
+frame against a :class:`~demoscrub.robot.bridge.Robot` and handles the robot's stiffness: wake up
 before the first frame, rest after the last one, on Ctrl-C (and the SIGTERM and SIGHUP the command
 line raises like it) and on errors, except when the connection itself is gone (there is nothing
 left to rest then).
@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.nao.bridge import Robot, RobotConnectionError
+from demoscrub.nao.keypoints import STATE_NAMES, Keypoints, MissingJointsError, to_state
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
-from demoscrub.nao.safety import SafetyDecision, check_max_delta, check_speed, hold, make_safe
-from demoscrub.perception.keypoints import STATE_NAMES, Keypoints, MissingJointsError, to_state
+from demoscrub.robot.bridge import Robot, RobotConnectionError
+from demoscrub.robot.safety import SafetyDecision, check_max_delta, check_speed, hold, make_safe
 
 #: States [N, 12] in STATE_NAMES order -> joint angles [N, 8] in JOINT_NAMES order.
 Policy = Callable[[np.ndarray], np.ndarray]
@@ -179,7 +179,7 @@ def imitate(
     policy
         States [N, 12] -> angles [N, 8], its limiting filter applied.
     robot
-        A connected :class:`~demoscrub.nao.bridge.Robot` (the bridge, or the simulated Nao).
+        A connected :class:`~demoscrub.robot.bridge.Robot` (the bridge, or the simulated Nao).
     fraction_max_speed
         Speed of every command, a fraction of each joint's maximum speed.
     max_delta

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import ARM_JOINTS, TORSO_JOINTS, Keypoints, frame_order_key
+from demoscrub.nao.keypoints import ARM_JOINTS, TORSO_JOINTS, Keypoints, frame_order_key
 
 _SHARED_INDEX = {
     "Neck": 1,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from demoscrub.benchmark.detection import (
+from demoscrub.experiments.detection import (
     detection_quality,
     detector_table,
     influence_explanation,

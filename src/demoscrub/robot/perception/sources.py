@@ -2,7 +2,7 @@
 
 Every source iterates over ``(frame_label, item)`` pairs in frame order. For images, video and
 webcams the item is an RGB uint8 image [H, W, 3] for a pose estimator; OpenPose sources already
-hold the joints and give :class:`~demoscrub.perception.keypoints.Keypoints`. Frame labels become
+hold the joints and give :class:`~demoscrub.nao.keypoints.Keypoints`. Frame labels become
 demonstration ids: the file name without suffix, or ``<video stem>_<frame index>`` (zero-padded to
 6 digits) for video and ``webcam<index>_<frame index>`` for a camera.
 """
@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import Keypoints, frame_order_key
-from demoscrub.perception.openpose import frame_label, openpose_files, read_openpose_file
+from demoscrub.nao.keypoints import Keypoints, frame_order_key
+from demoscrub.robot.perception.openpose import frame_label, openpose_files, read_openpose_file
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")

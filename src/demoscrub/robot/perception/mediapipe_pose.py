@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import Keypoints
+from demoscrub.nao.keypoints import Keypoints
 
 #: BlazePose landmark index of each joint demoscrub uses (the performer's own left and right).
 LANDMARKS: dict[str, int] = {

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from demoscrub.benchmark.alpha_selection import (
+from demoscrub.data.demoset import DemoSet
+from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.alpha_selection import (
     distinct_removals,
     removal_sets,
     select_alpha,
     split_reference,
 )
-from demoscrub.data.demoset import DemoSet
-from demoscrub.errors import DemoscrubError
 from demoscrub.handling import algorithm1
 
 ALPHAS = tuple(round(0.05 * i, 2) for i in range(11))

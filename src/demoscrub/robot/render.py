@@ -17,8 +17,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
 from demoscrub.atomic import atomic_path
+from demoscrub.nao.keypoints import Keypoints
 from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics
-from demoscrub.perception.keypoints import Keypoints
 
 LEFT_COLOUR, RIGHT_COLOUR, BODY_COLOUR = "tab:blue", "tab:red", "0.6"
 

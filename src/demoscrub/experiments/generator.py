@@ -39,22 +39,22 @@ import numpy as np
 import pandas as pd
 
 from demoscrub.atomic import atomic_path, write_text
-from demoscrub.benchmark.behaviours import (
+from demoscrub.data.demoset import DemoSet
+from demoscrub.data.io import write_demoset
+from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.behaviours import (
     BEHAVIOUR_NAMES,
     behaviour_motions,
     behaviour_spreads,
     sample_behaviours,
     sample_poses,
 )
-from demoscrub.benchmark.performer import (
+from demoscrub.experiments.performer import (
     STATE_NAMES,
     observe,
     sample_bodies,
     sample_cameras,
 )
-from demoscrub.data.demoset import DemoSet
-from demoscrub.data.io import write_demoset
-from demoscrub.errors import DemoscrubError
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
 
 ACTION_NAMES: tuple[str, ...] = tuple(f"action.{name}" for name in JOINT_NAMES)

@@ -9,7 +9,7 @@ from hypothesis.extra.numpy import arrays
 
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, PAPER_LIMITS
-from demoscrub.nao.safety import check_max_delta, check_speed, hold, make_safe
+from demoscrub.robot.safety import check_max_delta, check_speed, hold, make_safe
 
 MIDDLE = HARDWARE_LIMITS.mean(axis=1)
 

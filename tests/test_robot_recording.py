@@ -13,10 +13,10 @@ from demoscrub.cli.main import Terminated
 from demoscrub.cli.record import record
 from demoscrub.data.io import read_demoset
 from demoscrub.errors import DemoscrubError
+from demoscrub.nao.keypoints import STATE_NAMES, Keypoints, to_state
 from demoscrub.nao.limits import JOINT_NAMES
-from demoscrub.perception.keypoints import STATE_NAMES, Keypoints, to_state
-from demoscrub.perception.openpose import read_openpose_file, read_openpose_folder
-from demoscrub.recording import (
+from demoscrub.robot.perception.openpose import read_openpose_file, read_openpose_folder
+from demoscrub.robot.recording import (
     ACTION_NAMES,
     AngleTable,
     angle_table,
@@ -194,7 +194,7 @@ def test_no_usable_frame_is_an_error_and_writes_nothing(tmp_path):
 @pytest.fixture
 def simulated_nao():
     pytest.importorskip("qi", reason="qi not installed (pip install 'demoscrub[nao]')")
-    from demoscrub.nao.sim import SimulatedMotion, serve
+    from demoscrub.robot.sim import SimulatedMotion, serve
 
     motion = SimulatedMotion(realtime=False)
     session, url = serve(port=0, motion=motion)
@@ -243,7 +243,7 @@ def test_cli_runs_mediapipe_on_a_folder_of_photos(tmp_path):
     data = pytest.importorskip("skimage.data", reason="scikit-image not installed")
     import cv2
 
-    from demoscrub.perception.mediapipe_pose import MediaPipePose
+    from demoscrub.robot.perception.mediapipe_pose import MediaPipePose
 
     photo = data.astronaut()
     folder = tmp_path / "photos"

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import (
+from demoscrub.nao.keypoints import (
     STATE_NAMES,
     Keypoints,
     MissingJointsError,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import MissingJointsError, to_state
+from demoscrub.nao.keypoints import MissingJointsError, to_state
 
 # Where the astronaut's shoulder joints are in scikit-image's photo (512 x 512), read off the
 # picture by eye: her right shoulder on the image's left, her left on the image's right.
@@ -14,7 +14,7 @@ TOLERANCE_PX = 35.0
 
 
 def test_missing_mediapipe_names_the_extra(monkeypatch):
-    from demoscrub.perception import mediapipe_pose
+    from demoscrub.robot.perception import mediapipe_pose
 
     monkeypatch.setitem(sys.modules, "mediapipe", None)
     with pytest.raises(DemoscrubError, match=r"pip install 'demoscrub\[pose\]'"):
@@ -24,7 +24,7 @@ def test_missing_mediapipe_names_the_extra(monkeypatch):
 @pytest.fixture(scope="module")
 def estimator():
     pytest.importorskip("mediapipe", reason=NO_MEDIAPIPE)
-    from demoscrub.perception.mediapipe_pose import MediaPipePose
+    from demoscrub.robot.perception.mediapipe_pose import MediaPipePose
 
     with MediaPipePose(static_image_mode=True) as pose:
         yield pose
@@ -66,7 +66,7 @@ def test_non_rgb_uint8_input_is_refused(estimator):
 
 def test_closed_estimator_refuses_work():
     pytest.importorskip("mediapipe", reason=NO_MEDIAPIPE)
-    from demoscrub.perception.mediapipe_pose import MediaPipePose
+    from demoscrub.robot.perception.mediapipe_pose import MediaPipePose
 
     pose = MediaPipePose()
     pose.close()

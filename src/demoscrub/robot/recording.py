@@ -20,9 +20,9 @@ import pandas as pd
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
+from demoscrub.nao.keypoints import STATE_NAMES, Keypoints, MissingJointsError, to_state
 from demoscrub.nao.limits import JOINT_NAMES
-from demoscrub.perception.keypoints import STATE_NAMES, Keypoints, MissingJointsError, to_state
-from demoscrub.perception.sources import Frame
+from demoscrub.robot.perception.sources import Frame
 
 ACTION_NAMES: tuple[str, ...] = tuple(f"action.{name}" for name in JOINT_NAMES)
 
@@ -122,7 +122,7 @@ def robot_angles(url: str) -> Iterator[AnglesFor]:
 
     The arms must be free to move (stiffness 0) while the human poses them; this only reads.
     """
-    from demoscrub.nao.bridge import NaoBridge
+    from demoscrub.robot.bridge import NaoBridge
 
     with NaoBridge(url) as robot:
         yield lambda position, label: np.asarray(
@@ -174,7 +174,7 @@ def record_demonstrations(
     ----------
     frames
         ``(label, image or Keypoints)`` pairs, e.g. a source from
-        :func:`demoscrub.perception.sources.open_source`.
+        :func:`demoscrub.robot.perception.sources.open_source`.
     angles_for
         The angles [8] of the frame at (position, label), e.g. :meth:`AngleTable.lookup` or
         :func:`robot_angles`; it is asked as soon as a frame arrives, before pose estimation, so

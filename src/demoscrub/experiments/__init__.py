@@ -1,7 +1,7 @@
 """Benchmarks: the simulated Nao behaviour-imitation task of the paper (behaviours, performer and
 camera, generated training, reference and test sets)."""
 
-from demoscrub.benchmark.generator import (
+from demoscrub.experiments.generator import (
     MISLEADING_SHARES,
     REGIMES,
     NaoBenchmark,

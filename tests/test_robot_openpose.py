@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import MissingJointsError, to_state
-from demoscrub.perception.openpose import (
+from demoscrub.nao.keypoints import MissingJointsError, to_state
+from demoscrub.robot.perception.openpose import (
     parse_openpose,
     read_openpose_file,
     read_openpose_folder,

@@ -23,10 +23,10 @@ from scipy.stats import pearsonr, spearmanr
 from sklearn.metrics import average_precision_score, roc_auc_score
 from torch import nn
 
-from demoscrub.benchmark.generator import NaoBenchmark, generate_benchmark
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.registry import DETECTORS, detect
 from demoscrub.detectors.residual import demonstration_losses
+from demoscrub.experiments.generator import NaoBenchmark, generate_benchmark
 from demoscrub.handling import algorithm1
 from demoscrub.metrics import pcr
 from demoscrub.pipeline import compute_influence, fit_policy
@@ -183,9 +183,9 @@ def synthetic_table(
     policy: str = "mlp",
 ) -> pd.DataFrame:
     """AUROC and average precision of each detector on small generated sets
-    (:func:`demoscrub.benchmark.synthetic.synthetic_sets`, reference set a third of the training
+    (:func:`demoscrub.experiments.synthetic.synthetic_sets`, reference set a third of the training
     set), where a network has parameters to spare and can fit its misleading demonstrations."""
-    from demoscrub.benchmark.synthetic import synthetic_sets
+    from demoscrub.experiments.synthetic import synthetic_sets
 
     rows = []
     for n, share, seed in cases:

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.nao.bridge import NaoBridge, require_qi
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, VELOCITY_LIMITS
-from demoscrub.nao.sim import (
+from demoscrub.robot.bridge import NaoBridge, require_qi
+from demoscrub.robot.sim import (
     CROUCH,
     POSTURE_SPEED,
     STAND_INIT,

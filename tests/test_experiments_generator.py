@@ -1,6 +1,6 @@
 """The Nao behaviour-imitation benchmark: behaviours, performer and camera, generated sets, files.
 
-Sections follow the modules of demoscrub.benchmark: behaviours, performer, generator, and the
+Sections follow the modules of demoscrub.experiments: behaviours, performer, generator, and the
 ``benchmark nao-imitation`` command.
 """
 
@@ -12,7 +12,10 @@ import pytest
 from click.testing import CliRunner
 from sklearn.neighbors import KNeighborsRegressor
 
-from demoscrub.benchmark.behaviours import (
+from demoscrub.cli.experiments import benchmark
+from demoscrub.data.io import read_demoset
+from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.behaviours import (
     BEHAVIOURS,
     behaviour_frequencies,
     behaviour_means,
@@ -21,7 +24,7 @@ from demoscrub.benchmark.behaviours import (
     sample_behaviours,
     sample_poses,
 )
-from demoscrub.benchmark.generator import (
+from demoscrub.experiments.generator import (
     ACTION_NAMES,
     FRAMES_PER_EPISODE,
     MIN_MISLEADING_DISTANCE,
@@ -35,7 +38,7 @@ from demoscrub.benchmark.generator import (
     misleading_order,
     write_benchmark,
 )
-from demoscrub.benchmark.performer import (
+from demoscrub.experiments.performer import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
     KEYPOINT_NOISE_PX,
@@ -49,9 +52,6 @@ from demoscrub.benchmark.performer import (
     sample_bodies,
     sample_cameras,
 )
-from demoscrub.cli.benchmark import benchmark
-from demoscrub.data.io import read_demoset
-from demoscrub.errors import DemoscrubError
 from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics
 from demoscrub.nao.limits import HARDWARE_LIMITS
 

@@ -21,8 +21,8 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.nao.bridge import Robot, require_qi
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, VELOCITY_LIMITS, clip_to
+from demoscrub.robot.bridge import Robot, require_qi
 
 
 def _mirror(left: Sequence[float]) -> np.ndarray:

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from demoscrub.errors import DemoscrubError
-from demoscrub.perception.keypoints import Keypoints
-from demoscrub.perception.sources import (
+from demoscrub.nao.keypoints import Keypoints
+from demoscrub.robot.perception.sources import (
     ImageFiles,
     OpenPoseFiles,
     VideoFile,

@@ -21,14 +21,14 @@ from demoscrub.cli.main import Terminated, take_termination_signals
 from demoscrub.cli.record import record
 from demoscrub.cli.robot import imitate_command, sim_nao_command
 from demoscrub.errors import DemoscrubError
-from demoscrub.imitation import STOP_SIGNALS, imitate, plan_frame, robot_policy
-from demoscrub.nao.bridge import NaoBridge, RobotConnectionError, require_qi
+from demoscrub.nao.keypoints import ARM_JOINTS, STATE_NAMES, Keypoints
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, PAPER_LIMITS
-from demoscrub.nao.sim import STAND_INIT, SimulatedMotion, SimulatedRobot, serve
-from demoscrub.perception.keypoints import ARM_JOINTS, STATE_NAMES, Keypoints
 from demoscrub.policies.io import TrainedPolicy, save_policy
 from demoscrub.policies.limiting_filter import LimitingFilter
 from demoscrub.policies.models import make_policy
+from demoscrub.robot.bridge import NaoBridge, RobotConnectionError, require_qi
+from demoscrub.robot.imitation import STOP_SIGNALS, imitate, plan_frame, robot_policy
+from demoscrub.robot.sim import STAND_INIT, SimulatedMotion, SimulatedRobot, serve
 
 
 def _has_qi() -> bool:

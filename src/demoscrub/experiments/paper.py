@@ -41,15 +41,15 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 from sklearn.model_selection import GroupKFold
 from sklearn.neighbors import KNeighborsRegressor
 
-from demoscrub.benchmark.alpha_selection import (
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.registry import DEFAULT_DETECTOR, detect
+from demoscrub.experiments.alpha_selection import (
     distinct_removals,
     removal_sets,
     select_alpha,
     split_reference,
 )
-from demoscrub.benchmark.generator import MISLEADING_SHARES, NaoBenchmark, share_tag
-from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.registry import DEFAULT_DETECTOR, detect
+from demoscrub.experiments.generator import MISLEADING_SHARES, NaoBenchmark, share_tag
 from demoscrub.handling import algorithm1, negative_proportion, remove_all_negative
 from demoscrub.influence.loss import mse as per_demo_mse
 from demoscrub.metrics import COVARIATE_SHIFT_AUC, covariate_shift_auc, euclidean_errors, mse, pcr
