@@ -69,10 +69,10 @@ def npz_arrays() -> dict[str, np.ndarray]:
     }
 
 
-def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+def npz_bytes(arrays: dict[str, np.ndarray], compressed: bool = False) -> bytes:
     buffer = io.BytesIO()
     # Object arrays are pickled here on purpose: the reader must refuse them, not unpickle them.
-    np.savez(buffer, **arrays)
+    (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
     return buffer.getvalue()
 
 
@@ -114,6 +114,8 @@ def valid_files() -> dict[str, bytes]:
         "csv": frame.to_csv(index=False).encode(),
         "parquet": parquet_bytes(pa.Table.from_pandas(frame, preserve_index=False)),
         "npz": npz_bytes(npz_arrays()),
+        # Damage to deflated members fails differently (zlib.error, EOFError).
+        "compressed npz": npz_bytes(npz_arrays(), compressed=True),
         "hdf5": hdf5_bytes(),
     }
 
@@ -186,11 +188,12 @@ WHICH = st.sampled_from(["train", "ref"])
 @given(
     command=COMMANDS,
     damaged=WHICH,
-    suffix=st.sampled_from(["csv", "parquet", "npz"]),
+    kind=st.sampled_from(["csv", "parquet", "npz", "compressed npz"]),
     data=st.data(),
 )
-def test_damaged_table_bytes_are_refused_in_one_line(command, damaged, suffix, data):
-    content = data.draw(damaged_bytes(valid_files()[suffix]))
+def test_damaged_table_bytes_are_refused_in_one_line(command, damaged, kind, data):
+    content = data.draw(damaged_bytes(valid_files()[kind]))
+    suffix = kind.split()[-1]
     inputs, args = table_command(command, damaged, content, suffix)
     check_run(inputs, args, f"{damaged}.{suffix}")
 
