@@ -10,23 +10,13 @@ import time
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import NEEDS_QI
 
 from demoscrub.cli.main import cli
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES
 from demoscrub.robot.bridge import NaoBridge, RobotConnectionError, normalize_url, require_qi
 from demoscrub.robot.sim import STAND_INIT, SimulatedMotion, serve
-
-
-def _has_qi() -> bool:
-    try:
-        require_qi()
-    except DemoscrubError:
-        return False
-    return True
-
-
-NEEDS_QI = pytest.mark.skipif(not _has_qi(), reason="qi not installed (demoscrub[nao])")
 
 
 @pytest.fixture

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from conftest import NEEDS_QI
 
 from demoscrub.cli.main import Terminated, take_termination_signals
 from demoscrub.cli.record import record
@@ -29,17 +30,6 @@ from demoscrub.policies.models import make_policy
 from demoscrub.robot.bridge import NaoBridge, RobotConnectionError, require_qi
 from demoscrub.robot.imitation import STOP_SIGNALS, imitate, plan_frame, robot_policy
 from demoscrub.robot.sim import STAND_INIT, SimulatedMotion, SimulatedRobot, serve
-
-
-def _has_qi() -> bool:
-    try:
-        require_qi()
-    except DemoscrubError:
-        return False
-    return True
-
-
-NEEDS_QI = pytest.mark.skipif(not _has_qi(), reason="qi not installed (demoscrub[nao])")
 
 ACTION_NAMES = [f"action.{name}" for name in JOINT_NAMES]
 #: Performer facing the camera, arms out: pixel positions of the arm joints.

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import NEEDS_QI
 
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, VELOCITY_LIMITS
@@ -25,17 +26,6 @@ from demoscrub.robot.sim import (
     serve,
     time_to_reach,
 )
-
-
-def _has_qi() -> bool:
-    try:
-        require_qi()
-    except DemoscrubError:
-        return False
-    return True
-
-
-NEEDS_QI = pytest.mark.skipif(not _has_qi(), reason="qi not installed (demoscrub[nao])")
 
 NAMES = list(JOINT_NAMES)
 

@@ -29,27 +29,18 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
-from rich.console import Console
-from rich.progress import track
 
 from demoscrub.atomic import write_text
 from demoscrub.data.demoset import DemoSet
 from demoscrub.data.io import unreadable
 from demoscrub.data.steps import assemble, listing, split_keys
 from demoscrub.errors import DemoscrubError
+from demoscrub.progress import tracked
 
 SUPPORTED_VERSIONS = ("v2.1", "v3.0")
 DEFAULT_STATE_KEY = "observation.state"
 DEFAULT_ACTION_KEY = "action"
 _QUANTILE = re.compile(r"q(\d+)")
-# Progress goes to stderr so that stdout stays clean for what a command prints.
-_PROGRESS = Console(stderr=True)
-
-
-def _progress(items: list, description: str) -> Iterable:
-    return track(items, description=description, transient=True, console=_PROGRESS)
-
-
 @dataclass(frozen=True)
 class LeRobotLayout:
     """What a LeRobot folder holds: its ``info.json`` and one metadata row per episode.
@@ -327,7 +318,7 @@ def _episode_tables(
 ) -> Iterator[tuple[int, pa.Table, str]]:
     """``(episode_index, its rows, file name)`` for the episodes at ``positions``, in order."""
     cache: dict[Path, pa.Table] = {}
-    for position in _progress(positions, "reading episodes"):
+    for position in tracked(positions, "reading episodes"):
         episode = layout.episode_index[position]
         path = layout.data_file(position)
         if path not in cache:
@@ -580,7 +571,7 @@ def _write_v21(layout: LeRobotLayout, plan: pd.DataFrame, stage: Path) -> None:
     chunks_size = int(layout.info.get("chunks_size", 1000))
     meta = layout.root / "meta"
     (stage / "meta").mkdir()
-    for row in _progress(list(plan.itertuples()), "writing episodes"):
+    for row in tracked(list(plan.itertuples()), "writing episodes"):
         table = pq.read_table(layout.data_file(row.position))
         table = _replace_column(table, "episode_index", np.full(table.num_rows, row.new))
         table = _replace_column(table, "index", np.arange(row.start, row.stop))
@@ -644,7 +635,7 @@ def _write_v30(layout: LeRobotLayout, plan: pd.DataFrame, stage: Path) -> None:
     offset = dict(zip(plan["old"], plan["start"].to_numpy() - old_start, strict=True))
     new_index = dict(zip(plan["old"], plan["new"], strict=True))
     files = {layout.data_file(p) for p in plan["position"]}
-    for path in _progress(sorted(files), "writing data files"):
+    for path in tracked(sorted(files), "writing data files"):
         table = pq.read_table(path)
         old = table.column("episode_index").to_numpy()
         table = table.filter(pa.array(np.isin(old, plan["old"].to_numpy())))

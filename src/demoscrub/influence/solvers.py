@@ -86,30 +86,6 @@ def extreme_eigenvalues(
     return float(ritz[0]), float(ritz[-1])
 
 
-def largest_eigenvalue(
-    matvec: MatVec,
-    size: int,
-    iters: int = 30,
-    seed: int = 0,
-    dtype: torch.dtype = torch.float64,
-    device: torch.device | str | None = None,
-) -> float:
-    """Largest-magnitude eigenvalue by power iteration from a seeded start (a slight
-    underestimate after few iterations; :func:`extreme_eigenvalues` converges faster)."""
-    g = torch.Generator().manual_seed(seed)
-    v = torch.randn(size, generator=g, dtype=torch.float64).to(device=device, dtype=dtype)
-    v /= v.norm()
-    value = 0.0
-    for _ in range(iters):
-        w = matvec(v)
-        value = float(v.dot(w))
-        norm = w.norm()
-        if norm == 0:
-            return 0.0
-        v = w / norm
-    return abs(value)
-
-
 def solve_direct(matrix: torch.Tensor, b: torch.Tensor, damping: float) -> Solution:
     """Eigendecomposition solve. Negative eigenvalues (a saddle or numerical noise) are replaced by
     their magnitude, so every direction is damped and the solve stays well defined; their number and

@@ -16,7 +16,7 @@ from torch import nn
 from demoscrub.influence.curvature import Curvature
 from demoscrub.influence.functional import FlatPolicy
 from demoscrub.influence.loss import LossFn, mse
-from demoscrub.influence.solvers import largest_eigenvalue, solve_cg
+from demoscrub.influence.solvers import extreme_eigenvalues, solve_cg
 from demoscrub.policies.models import LinearPolicy, Policy
 from demoscrub.progress import progress_bar
 
@@ -139,7 +139,7 @@ def _newton_polish(
     theta = flat.theta()
     value, grad = _objective_and_grad(flat, theta, s, a)
     op = Curvature(flat, theta, s, a, "hessian")
-    mu = 1e-3 * largest_eigenvalue(op.matvec, op.size, iters=15)
+    mu = 1e-3 * max(abs(v) for v in extreme_eigenvalues(op.matvec, op.size, iters=15))
     taken = 0
     with progress_bar("polishing the minimum (Newton)", total=steps, quiet=quiet) as bar:
         for _ in range(steps):
@@ -189,9 +189,9 @@ def _lbfgs(
     done = 0
     with progress_bar("deriving policy (L-BFGS)", total=max_iter, quiet=quiet) as bar:
         while done < max_iter:
-            before = optimizer.state[optimizer._params[0]].get("n_iter", 0)
+            before = optimizer.state[params[0]].get("n_iter", 0)
             loss = optimizer.step(closure)
-            after = optimizer.state[optimizer._params[0]].get("n_iter", 0)
+            after = optimizer.state[params[0]].get("n_iter", 0)
             step = max(after - before, 1)
             done += step
             grad_norm = torch.cat([p.grad.reshape(-1) for p in params]).norm()
