@@ -167,7 +167,7 @@ def load_sets(
         shared = np.intersect1d(train.ids.astype(str), reference.ids.astype(str))
         if shared.size:
             raise DemoscrubError(
-                f"the training and reference selections share {shared.size} "
+                f"{train_path}: the training and reference selections share {shared.size} "
                 f"demonstrations (e.g. {shared[0]}); they must be disjoint"
             )
     reference = train.check_compatible(reference)

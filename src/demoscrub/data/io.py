@@ -241,12 +241,19 @@ def csv_lines(path: Path, n_rows: int) -> np.ndarray:
         return np.arange(2, n_rows + 2)
     starts = []
     with open(path, newline="", encoding="utf-8", errors="replace") as handle:
+        # pandas read the file already: its cells may be longer than csv's default field limit.
         reader = csv.reader(handle)
+        limit = csv.field_size_limit(len(data) + 1)
         previous = 0
-        for record in reader:
-            if record and any(cell.strip() for cell in record):
-                starts.append(previous + 1)
-            previous = reader.line_num
+        try:
+            for record in reader:
+                if record and any(cell.strip() for cell in record):
+                    starts.append(previous + 1)
+                previous = reader.line_num
+        except csv.Error:
+            starts = []
+        finally:
+            csv.field_size_limit(limit)
     if len(starts) != n_rows + 1:
         return np.arange(2, n_rows + 2)
     return np.asarray(starts[1:])
