@@ -19,8 +19,9 @@ def misled():
     return policy, train, ref, np.isin(np.arange(len(train)), bad)
 
 
-@pytest.mark.parametrize("name", list(DETECTORS))
+@pytest.mark.parametrize("name", [n for n in DETECTORS if n != "cv-episode"])
 def test_bad_demonstrations_score_negative_and_good_ones_positive(misled, name):
+    """Single misleading rows; cv-episode judges whole episodes (tests/test_detectors_pooled)."""
     policy, train, ref, misleading = misled
     result = detect(name, policy, train, ref, batch_size=64)
     assert result.score.shape == (len(train),)

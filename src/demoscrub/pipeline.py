@@ -27,6 +27,9 @@ from demoscrub.policies.fit import default_l2, fit_policy
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.policies.limiting_filter import LimitingFilter
 
+#: The paper's threshold of the negative proportion r.
+PAPER_ALPHA = 0.10
+
 
 @dataclass
 class CleanResult:
@@ -35,6 +38,7 @@ class CleanResult:
     policy: TrainedPolicy
     derivation: DerivationReport | None
     scores: Scores
+    alpha: float
     handling: Handling
     kept_rows: np.ndarray
     group_labels: np.ndarray | None = None
@@ -81,7 +85,7 @@ def clean(
     detector: str = DEFAULT_DETECTOR,
     detector_options: dict[str, Any] | None = None,
     strategy: str = "algorithm1",
-    alpha: float = 0.10,
+    alpha: float | None = None,
     k: int | None = None,
     group_by: str | None = "default",
     aggregate: str = "sum",
@@ -94,7 +98,9 @@ def clean(
     """Derive the policy (unless given), score every demonstration with ``detector`` and handle
     the scores.
 
-    ``seed`` seeds the derivation and the detector's random choices. ``group_by="default"``
+    ``alpha=None`` takes the alpha the ``auto`` detector chose on the held-out reference set
+    (0.10, the paper's, with any other detector). ``seed`` seeds the derivation and the
+    detector's random choices. ``group_by="default"``
     handles whole episodes for episodic data sets and single rows for tables
     (:func:`default_grouping`); ``None`` always handles single rows. Removing every demonstration
     is refused: it means the reference set shows another task.
@@ -108,9 +114,12 @@ def clean(
             train, policy, l2=l2, seed=seed, limiting_filter=limiting_filter,
             max_iter=max_iter, quiet=quiet,
         )
-    scores = detect(
-        detector, policy, train, reference, seed=seed, quiet=quiet, **(detector_options or {})
-    )
+    options = dict(detector_options or {})
+    if detector == "auto":
+        options.setdefault("group_by", group_by)
+    scores = detect(detector, policy, train, reference, seed=seed, quiet=quiet, **options)
+    if alpha is None:
+        alpha = scores.diagnostics.get("alpha", PAPER_ALPHA)
     handling, kept_rows, labels, group_scores = handle_scores(
         train,
         scores.score,
@@ -125,7 +134,9 @@ def clean(
             "every demonstration would be removed (all scores negative); "
             "check that the reference set shows the same task"
         )
-    return CleanResult(policy, derivation, scores, handling, kept_rows, labels, group_scores)
+    return CleanResult(
+        policy, derivation, scores, alpha, handling, kept_rows, labels, group_scores
+    )
 
 
 __all__ = [

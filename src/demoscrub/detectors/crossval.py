@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -82,6 +83,59 @@ class CrossvalOptions:
             positive(name, getattr(self, name))
 
 
+class HeldOut(NamedTuple):
+    """Held-out losses of every training demonstration, the rows the trimmed re-fit kept, the
+    re-fit's own residual scores and tolerance, and what it took."""
+
+    losses: np.ndarray
+    kept: np.ndarray
+    refit_scores: np.ndarray
+    refit_tolerance: float
+    diagnostics: dict
+
+
+def held_out_losses(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    options: CrossvalOptions | None = None,
+    *,
+    seed: int = 0,
+    quiet: bool = True,
+) -> HeldOut:
+    """L(z_n, theta_{-fold(n)}) for every training demonstration (module docstring, steps 1-3)."""
+    options = options or CrossvalOptions()
+    reference = train.check_compatible(reference)
+    fold = fold_assignment(train, options.folds, seed)
+    n_folds = int(fold.max() + 1)
+    l2 = policy_l2(policy)
+    with progress_bar("cross-validated residuals", n_folds + 1, quiet) as bar:
+        refit = refit_rounds(
+            policy, train, reference, max_iter=options.max_iter, batch_size=options.batch_size
+        )
+        kept = trimmed_rows(refit.scores)
+        bar.advance()
+        losses = np.empty(len(train))
+        for f in range(n_folds):
+            held_out = fold == f
+            fitted, _ = trimmed_refit(
+                refit.module, train, reference, kept & ~held_out, l2=l2,
+                max_iter=options.fold_max_iter,
+            )
+            losses[held_out] = demonstration_losses(
+                fitted, train.states[held_out], train.actions[held_out], options.batch_size
+            )
+            bar.advance()
+    diagnostics = {
+        "n_trimmed": int((~kept).sum()),
+        "folds": n_folds,
+        "rounds": refit.history,
+        "n_train": len(train),
+        "n_reference": len(reference),
+    }
+    return HeldOut(losses, kept, refit.scores, refit.tolerance, diagnostics)
+
+
 def cv_residual(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -93,39 +147,14 @@ def cv_residual(
 ) -> Scores:
     """tau_cv - L(z_n, theta_{-fold(n)}) (module docstring); ``seed`` deals the folds.
     ``policy`` is not modified."""
-    options = options or CrossvalOptions()
-    max_iter, fold_max_iter, batch_size = (
-        options.max_iter, options.fold_max_iter, options.batch_size
-    )
-    reference = train.check_compatible(reference)
     start = time.perf_counter()
-    fold = fold_assignment(train, options.folds, seed)
-    n_folds = int(fold.max() + 1)
-    l2 = policy_l2(policy)
-    with progress_bar("cross-validated residuals", n_folds + 1, quiet) as bar:
-        refit = refit_rounds(policy, train, reference, max_iter=max_iter, batch_size=batch_size)
-        kept = trimmed_rows(refit.scores)
-        bar.advance()
-        losses = np.empty(len(train))
-        for f in range(n_folds):
-            held_out = fold == f
-            fitted, _ = trimmed_refit(
-                refit.module, train, reference, kept & ~held_out, l2=l2, max_iter=fold_max_iter
-            )
-            losses[held_out] = demonstration_losses(
-                fitted, train.states[held_out], train.actions[held_out], batch_size
-            )
-            bar.advance()
-    tolerance = outlier_tolerance(losses[kept], train.action_dim)
-    scores = tolerance - losses
+    held = held_out_losses(policy, train, reference, options, seed=seed, quiet=quiet)
+    tolerance = outlier_tolerance(held.losses[held.kept], train.action_dim)
+    scores = tolerance - held.losses
     diagnostics = {
         "tolerance": tolerance,
         "n_negative": int((scores < 0).sum()),
-        "n_trimmed": int((~kept).sum()),
-        "folds": n_folds,
-        "rounds": refit.history,
-        "n_train": len(train),
-        "n_reference": len(reference),
+        **held.diagnostics,
         "seconds": {"total": time.perf_counter() - start},
     }
     return Scores(scores, diagnostics)

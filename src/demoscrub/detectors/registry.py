@@ -5,9 +5,13 @@
 outlier tolerance tau (:mod:`demoscrub.detectors.residual`).
 ``refit-residual``: the same at a policy re-fitted without the first pass's negatives and with
 the reference set (:mod:`demoscrub.detectors.refit`).
-``cv-residual`` (the default): held-out losses, each fold of episodes predicted by a policy
-re-fitted without it and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
-docs/detectors.md compares them.
+``cv-residual``: held-out losses, each fold of episodes predicted by a policy re-fitted without it
+and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
+``cv-episode`` and ``cv-combined``: the held-out losses pooled over each episode, alone or with the
+row's own (:mod:`demoscrub.detectors.pooled`).
+``auto`` (the default): the candidate and the alpha whose removal gives the lowest loss on a
+held-out part of the reference set, removing as little as that evidence allows
+(:mod:`demoscrub.detectors.select`). docs/detectors.md compares them.
 """
 
 from __future__ import annotations
@@ -18,8 +22,10 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Detector, Scores
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
 from demoscrub.detectors.paper import PaperOptions, paper
+from demoscrub.detectors.pooled import cv_combined, cv_episode
 from demoscrub.detectors.refit import RefitOptions, refit_residual
 from demoscrub.detectors.residual import ResidualOptions, residual
+from demoscrub.detectors.select import AutoOptions, auto
 from demoscrub.errors import check_choice
 from demoscrub.policies.io import TrainedPolicy
 
@@ -30,9 +36,12 @@ DETECTORS: dict[str, Detector] = {
         Detector("residual", residual, ResidualOptions, "in-sample loss against tau"),
         Detector("refit-residual", refit_residual, RefitOptions, "loss after a trimmed re-fit"),
         Detector("cv-residual", cv_residual, CrossvalOptions, "held-out loss by episode folds"),
+        Detector("cv-episode", cv_episode, CrossvalOptions, "held-out loss pooled per episode"),
+        Detector("cv-combined", cv_combined, CrossvalOptions, "row or episode beyond tolerance"),
+        Detector("auto", auto, AutoOptions, "chosen on a held-out part of the reference set"),
     )
 }
-DEFAULT_DETECTOR = "cv-residual"
+DEFAULT_DETECTOR = "auto"
 
 
 def get_detector(name: str) -> Detector:

@@ -1,0 +1,229 @@
+"""The default: choose the detector and how much to remove by the teacher's evidence.
+
+The one signal a user can trust is the teacher's reference set, so the choice is made on it and on
+nothing fitted to any benchmark:
+
+1. The reference set is split (seeded, by whole episodes when it has them) into an anchor part,
+   which the detectors use as their reference, and a validation part, which nothing is fitted to.
+2. One cross-validation against the anchor part (:mod:`demoscrub.detectors.crossval`) gives every
+   candidate's scores: the in-sample ``residual``, the trimmed re-fit's ``refit-residual``, the
+   held-out ``cv-residual``, and, with episodes, the pooled ``cv-episode`` and ``cv-combined``
+   (:mod:`demoscrub.detectors.pooled`).
+3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
+   proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
+   started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
+   by its mean loss on the validation part.
+4. The choice is the proposal that removes the fewest demonstrations among those whose validation
+   loss is within one standard error (of the paired per-demonstration differences) of the best:
+   removing a demonstration has to earn its place, so a teacher loses as little as the evidence
+   allows.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.base import Scores, positive
+from demoscrub.detectors.crossval import (
+    DEFAULT_FOLDS,
+    FOLD_MAX_ITER,
+    CrossvalOptions,
+    fold_assignment,
+    held_out_losses,
+)
+from demoscrub.detectors.pooled import episode_scores
+from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance, residual_scores
+from demoscrub.errors import DemoscrubError
+from demoscrub.handling import algorithm1, group_influence, rows_of_groups
+from demoscrub.policies.derivation import derive_policy
+from demoscrub.policies.fit import policy_l2
+from demoscrub.policies.io import TrainedPolicy
+from demoscrub.progress import progress_bar
+
+CANDIDATES = ("residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined")
+#: Candidates that pool the rows of an episode, offered only when the set has episodes.
+POOLED = ("cv-episode", "cv-combined")
+#: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
+MIN_VALIDATION = 10
+
+
+@dataclass(frozen=True)
+class AutoOptions:
+    """``candidates`` (detector names), the ``alphas`` of Algorithm 1 each is handled with, the
+    ``validation_share`` of the reference set held out, the L-BFGS budget of each proposal's
+    re-fit, ``group_by`` (``"episode"`` when whole episodes are removed), the cross-validation's
+    ``folds`` and the forward passes' ``batch_size``."""
+
+    candidates: tuple[str, ...] = CANDIDATES
+    alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
+    validation_share: float = 0.5
+    refit_max_iter: int = FOLD_MAX_ITER
+    group_by: str | None = None
+    folds: int = DEFAULT_FOLDS
+    batch_size: int = 8192
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.candidates if c not in CANDIDATES]
+        if unknown or not self.candidates:
+            raise DemoscrubError(
+                f"unknown candidate {unknown[0] if unknown else '(none)'!r}; expected some of "
+                f"{', '.join(CANDIDATES)}"
+            )
+        if not all(0 <= a <= 1 for a in self.alphas) or not self.alphas:
+            raise DemoscrubError(f"alphas must lie in [0, 1], got {self.alphas}")
+        if not 0 < self.validation_share < 1:
+            raise DemoscrubError(
+                f"validation_share must lie in (0, 1), got {self.validation_share}"
+            )
+        positive("refit_max_iter", self.refit_max_iter)
+        positive("batch_size", self.batch_size)
+
+
+def split_reference(reference: DemoSet, share: float, seed: int) -> tuple[DemoSet, DemoSet]:
+    """(anchor, validation): ``share`` of the reference set's episodes (rows without episodes)
+    held out, dealt with a seeded random order."""
+    folds = max(2, round(1 / share))
+    fold = fold_assignment(reference, folds, seed)
+    validation = fold == 0
+    return reference.subset(~validation), reference.subset(validation)
+
+
+def removal(scores: np.ndarray, alpha: float, labels: np.ndarray | None) -> np.ndarray:
+    """Boolean mask of the rows Algorithm 1 at ``alpha`` removes (whole groups with labels)."""
+    if labels is None:
+        return ~algorithm1(scores, alpha).kept
+    names, group_scores = group_influence(scores, labels)
+    handling = algorithm1(group_scores, alpha)
+    return rows_of_groups(labels, names[handling.removed])
+
+
+def candidate_scores(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    anchor: DemoSet,
+    options: AutoOptions,
+    seed: int,
+    quiet: bool,
+) -> dict[str, np.ndarray]:
+    """Every candidate's scores, from one cross-validation against ``anchor``."""
+    held = held_out_losses(
+        policy, train, anchor, CrossvalOptions(folds=options.folds, batch_size=options.batch_size),
+        seed=seed, quiet=quiet,
+    )
+    row = outlier_tolerance(held.losses[held.kept], train.action_dim) - held.losses
+    scores = {
+        "residual": residual_scores(policy.module, train, batch_size=options.batch_size)[0],
+        "refit-residual": held.refit_scores,
+        "cv-residual": row,
+    }
+    has_episodes = train.episodes is not None and len(np.unique(train.episodes)) < len(train)
+    if has_episodes:
+        pooled, _ = episode_scores(held.losses, train.episodes)
+        scores["cv-episode"] = pooled
+        scores["cv-combined"] = np.minimum(row, pooled)
+    return {name: scores[name] for name in options.candidates if name in scores}
+
+
+def _validation_losses(policy, train, keep, validation, options, l2) -> np.ndarray:
+    module = copy.deepcopy(policy.module)
+    derive_policy(
+        module, train.states[keep], train.actions[keep], l2=l2,
+        max_iter=options.refit_max_iter, fit_normalisation=False, polish=False,
+    )
+    return demonstration_losses(
+        module, validation.states, validation.actions, options.batch_size
+    )
+
+
+def choose(losses: dict[tuple, np.ndarray], removed: dict[tuple, int]) -> tuple:
+    """The proposal removing the fewest rows among those within one standard error of the best
+    mean validation loss (paired differences)."""
+    best = min(losses, key=lambda key: losses[key].mean())
+    within = []
+    for key, values in losses.items():
+        difference = values - losses[best]
+        error = difference.std(ddof=1) / np.sqrt(len(difference)) if len(difference) > 1 else 0
+        if difference.mean() <= error:
+            within.append(key)
+    return min(within, key=lambda key: (removed[key], losses[key].mean()))
+
+
+def auto(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    options: AutoOptions | None = None,
+    *,
+    seed: int = 0,
+    quiet: bool = True,
+) -> Scores:
+    """The chosen candidate's scores; ``diagnostics["alpha"]`` is the chosen alpha and
+    ``diagnostics["candidates"]`` every proposal's validation loss (module docstring)."""
+    options = options or AutoOptions()
+    reference = train.check_compatible(reference)
+    start = time.perf_counter()
+    anchor, validation = split_reference(reference, options.validation_share, seed)
+    if len(validation) < MIN_VALIDATION or len(anchor) < MIN_VALIDATION:
+        raise DemoscrubError(
+            f"{reference.source}: {len(reference)} reference demonstrations are too few to hold "
+            f"out {MIN_VALIDATION} for choosing the detector; choose one with --detector "
+            "(e.g. cv-residual)"
+        )
+    scores = candidate_scores(policy, train, anchor, options, seed, quiet)
+    labels = train.labels(options.group_by) if options.group_by else None
+    proposals: dict[tuple, list[tuple[str, float]]] = {}
+    masks: dict[tuple, np.ndarray] = {}
+    nothing = np.zeros(len(train), dtype=bool)
+    key = tuple(np.flatnonzero(nothing))
+    proposals[key], masks[key] = [("none", 1.0)], nothing
+    for name, values in scores.items():
+        for alpha in options.alphas:
+            mask = removal(values, alpha, labels)
+            if mask.all():
+                continue
+            key = tuple(np.flatnonzero(mask))
+            proposals.setdefault(key, []).append((name, alpha))
+            masks[key] = mask
+    l2 = policy_l2(policy)
+    losses = {}
+    with progress_bar("choosing the detector (re-fits)", len(masks), quiet) as bar:
+        for key, mask in masks.items():
+            losses[key] = _validation_losses(policy, train, ~mask, validation, options, l2)
+            bar.advance()
+    removed = {key: int(mask.sum()) for key, mask in masks.items()}
+    chosen_key = choose(losses, removed)
+    name, alpha = proposals[chosen_key][0]
+    if name == "none":
+        # Nothing earns its removal: report the best detector's scores, handled at alpha 1.
+        best = min(
+            (k for k in losses if proposals[k][0][0] != "none"),
+            key=lambda k: losses[k].mean(), default=None,
+        )
+        name = proposals[best][0][0] if best is not None else next(iter(scores))
+    table = [
+        {
+            "detector": detector,
+            "alpha": a,
+            "n_removed": removed[key],
+            "validation_loss": float(losses[key].mean()),
+        }
+        for key in masks
+        for detector, a in proposals[key]
+    ]
+    diagnostics = {
+        "chosen": name,
+        "alpha": alpha,
+        "n_removed_chosen": removed[chosen_key],
+        "candidates": table,
+        "n_anchor": len(anchor),
+        "n_validation": len(validation),
+        "refits": len(masks),
+        "n_negative": int((scores[name] < 0).sum()),
+        "seconds": {"total": time.perf_counter() - start},
+    }
+    return Scores(scores[name], diagnostics)

@@ -1,0 +1,93 @@
+"""The default detector chooses the candidate and how much to remove on a held-out part of the
+reference set, and removes as little as that evidence allows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import make_sets
+
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.select import auto, choose, split_reference
+from demoscrub.errors import DemoscrubError
+from demoscrub.pipeline import clean, fit_policy
+
+
+def test_the_reference_split_is_by_whole_episodes_disjoint_and_seeded():
+    train, _, _ = make_sets(n_train=200, seed=3)
+    anchor, validation = split_reference(train, 0.5, seed=4)
+    assert set(anchor.episodes) & set(validation.episodes) == set()
+    assert len(anchor) + len(validation) == len(train)
+    again, _ = split_reference(train, 0.5, seed=4)
+    np.testing.assert_array_equal(anchor.ids, again.ids)
+
+
+def test_choose_takes_the_fewest_removals_within_one_standard_error_of_the_best():
+    rng = np.random.default_rng(0)
+    base = rng.uniform(1.0, 2.0, size=200)
+    losses = {
+        (): base + 0.5,                         # removing nothing: clearly worse
+        (1,): base + 0.001 * rng.normal(size=200),  # as good as the best, one removal
+        (1, 2, 3): base,                        # the best, three removals
+    }
+    removed = {(): 0, (1,): 1, (1, 2, 3): 3}
+    assert choose(losses, removed) == (1,)
+    losses[(1,)] = base + 0.2
+    assert choose(losses, removed) == (1, 2, 3)
+
+
+def small_linear_task(bad_episodes=(2, 7), seed=0):
+    """The simplest real case: 12 episodes of 30 frames, 6-D state, the action a linear map of the
+    state plus noise; two training episodes have large random actions."""
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(6, 6))
+    states = rng.normal(size=(360, 6))
+    actions = states @ w + 0.01 * rng.normal(size=(360, 6))
+    episodes = np.repeat(np.arange(12), 30)
+    garbage = np.isin(episodes, bad_episodes)
+    actions[garbage] = rng.normal(0.0, 10.0, size=(garbage.sum(), 6))
+    demos = DemoSet(states, actions, ids=np.arange(360).astype(str), episodes=episodes)
+    train, ref = demos.subset(episodes < 10), demos.subset(episodes >= 10)
+    train.layout = ref.layout = "lerobot"
+    return train, ref
+
+
+def test_gross_errors_on_a_small_set_are_found_with_the_default_mlp():
+    """An MLP memorises the two garbage episodes (in-sample they fit as well as the clean ones);
+    the default must still remove exactly them."""
+    train, ref = small_linear_task()
+    outcome = clean(train, ref, "mlp", seed=0)
+    removed = sorted(set(train.episodes[~outcome.kept_rows].tolist()))
+    assert removed == [2, 7], outcome.scores.diagnostics["chosen"]
+
+
+def test_a_clean_set_loses_almost_nothing():
+    train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=5)
+    outcome = clean(train, ref, "linear", seed=1)
+    assert (~outcome.kept_rows).mean() < 0.01
+
+
+def test_misleading_demonstrations_are_removed_and_few_others():
+    train, ref, bad = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=6)
+    outcome = clean(train, ref, "mlp", seed=2)
+    removed = np.flatnonzero(~outcome.kept_rows)
+    hits = np.isin(removed, bad).sum()
+    assert hits / len(bad) >= 0.9 and hits / len(removed) >= 0.7
+
+
+def test_the_choice_is_reproducible_and_reported():
+    train, ref, _ = make_sets(n_train=200, n_ref=80, seed=7)
+    policy, _ = fit_policy(train, "linear")
+    one, two = (auto(policy, train, ref, seed=3) for _ in range(2))
+    np.testing.assert_array_equal(one.score, two.score)
+    d = one.diagnostics
+    assert d["chosen"] in {c["detector"] for c in d["candidates"]} | {"residual"}
+    assert {"alpha", "n_validation", "refits", "candidates"} <= set(d)
+    assert any(c["detector"] == "none" for c in d["candidates"])
+
+
+def test_too_small_a_reference_set_is_refused_with_advice():
+    train, ref, _ = make_sets(n_train=100, n_ref=12, seed=8)
+    policy, _ = fit_policy(train, "linear")
+    with pytest.raises(DemoscrubError, match="too few.*--detector"):
+        auto(policy, train, ref)
