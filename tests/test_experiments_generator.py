@@ -4,6 +4,7 @@ Sections follow the modules of demoscrub.experiments: behaviours, performer, gen
 ``benchmark nao-imitation`` command.
 """
 
+import hashlib
 import json
 
 import numpy as np
@@ -21,15 +22,22 @@ from demoscrub.experiments.behaviours import (
     behaviour_means,
     behaviour_spreads,
     mirror_arm,
+    mirror_pose,
     sample_behaviours,
     sample_poses,
 )
 from demoscrub.experiments.generator import (
     ACTION_NAMES,
+    CARELESS_ERROR_STD,
+    ERROR_KINDS,
     FRAMES_PER_EPISODE,
+    LAG_FRAMES,
     MIN_MISLEADING_DISTANCE,
     MISLEADING_SHARES,
+    OFFSET_JOINTS,
+    OFFSET_RAD,
     REGIMES,
+    RUN_FRAMES,
     SHARED_ERROR_SHARE,
     SMALL_SIZES,
     generate_benchmark,
@@ -42,6 +50,9 @@ from demoscrub.experiments.performer import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
     KEYPOINT_NOISE_PX,
+    OTHER_SIDE,
+    SNAP_KEYPOINTS,
+    STATE_KEYPOINTS,
     STATE_NAMES,
     Body,
     Camera,
@@ -51,6 +62,7 @@ from demoscrub.experiments.performer import (
     project,
     sample_bodies,
     sample_cameras,
+    swap_sides,
 )
 from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics
 from demoscrub.nao.limits import HARDWARE_LIMITS
@@ -62,6 +74,16 @@ MEANS = dict(zip([b.name for b in BEHAVIOURS], behaviour_means(), strict=True))
 @pytest.fixture(scope="module")
 def small():
     return {regime: generate_benchmark(regime, small=True, seed=0) for regime in REGIMES}
+
+
+_GENERATED = {}
+
+
+def generated(regime, errors):
+    """The small benchmark of seed 0 with the error kinds ``errors``, generated once."""
+    if (regime, errors) not in _GENERATED:
+        _GENERATED[regime, errors] = generate_benchmark(regime, small=True, seed=0, errors=errors)
+    return _GENERATED[regime, errors]
 
 
 def in_limits(angles):
@@ -106,6 +128,16 @@ def test_one_arm_behaviours_come_in_mirror_image_pairs():
             twin = MEANS[name.replace("(left)", "(right)")]
             np.testing.assert_allclose(mirror_arm(mean[:4]), twin[4:])
             np.testing.assert_allclose(mirror_arm(mean[4:]), twin[:4])
+
+
+def test_the_mirror_pose_exchanges_the_arms_and_undoes_itself():
+    left, right = MEANS["hand raised (left)"], MEANS["hand raised (right)"]
+    np.testing.assert_allclose(mirror_pose(left), right)
+    np.testing.assert_allclose(mirror_pose(mirror_pose(right)), right)
+    pitch = [0, 4]
+    np.testing.assert_array_equal(mirror_pose(left)[pitch], left[[4, 0]])
+    assert in_limits(mirror_pose(sample_poses(sample_behaviours(500, np.random.default_rng(0)),
+                                              np.random.default_rng(1))))
 
 
 def test_sampled_poses_stay_in_the_limits_and_centre_on_the_behaviour():
@@ -182,6 +214,16 @@ def test_keypoint_noise_is_a_few_pixels_with_rare_larger_jitter():
     wrist_median = np.median(error[:, 4:])
     assert wrist_median == pytest.approx(0.674 * KEYPOINT_NOISE_PX["Wrist"], rel=0.1)
     assert 0.001 < (error > 25).mean() < 0.01
+
+
+def test_a_left_right_swap_exchanges_every_keypoint_with_its_twin():
+    states = np.arange(24, dtype=float).reshape(2, 12)
+    swapped = swap_sides(states).reshape(2, 6, 2)
+    for k, name in enumerate(STATE_KEYPOINTS):
+        twin = STATE_KEYPOINTS[OTHER_SIDE[k]]
+        assert {name[0], twin[0]} == {"L", "R"} and name[1:] == twin[1:]
+        np.testing.assert_array_equal(swapped[:, k], states.reshape(2, 6, 2)[:, OTHER_SIDE[k]])
+    np.testing.assert_array_equal(swap_sides(swap_sides(states)), states)
 
 
 def test_one_body_per_performer_can_be_shared_by_many_captures():
@@ -362,10 +404,278 @@ def test_written_files_read_back_as_the_same_sets(small, tmp_path):
     back = read_demoset(tmp_path / "train_16.csv")
     np.testing.assert_allclose(back.actions, bench.corrupted[0.16].actions)
     np.testing.assert_array_equal(back.episodes, bench.clean.episodes)
-    labels = pd.read_csv(tmp_path / "labels_16.csv")
-    assert list(labels.columns) == ["id", "misleading", "angle_error"]
+    labels = pd.read_csv(tmp_path / "labels_16.csv", keep_default_na=False)
+    assert list(labels.columns) == ["id", "misleading", "kind", "angle_error", "state_error"]
+    pd.testing.assert_frame_equal(labels, bench.labels[0.16], check_dtype=False)
     meta = json.loads((tmp_path / "benchmark.json").read_text())
     assert meta["misleading_counts"]["16"] == int(labels["misleading"].sum())
+    assert meta["errors"] == ["glitch"]
+    assert meta["misleading_counts_by_kind"]["16"] == {"glitch": int(labels["misleading"].sum())}
+    assert "`glitch`" in (tmp_path / "README.md").read_text()
+
+
+# --- error kinds ------------------------------------------------------------------------------
+
+#: Digest of the small benchmarks of seed 0 as generated before the error kinds existed
+#: (floats rounded to 6 decimals, so that the last bits of a platform's libm do not count).
+DEFAULT_DIGESTS = {"iid": "3905fa917042ebc4", "sessions": "9c38341b30aaba54"}
+STATE_KINDS = ("swap", "snap")
+#: Every error kind in every regime it exists in, and the mix of all of them.
+KIND_CASES = [(regime, (kind,)) for regime in REGIMES for kind in ERROR_KINDS
+              if not (regime == "iid" and kind == "lag")] + [
+    ("iid", tuple(k for k in ERROR_KINDS if k != "lag")), ("sessions", ERROR_KINDS)]
+
+
+def digest(bench):
+    h = hashlib.sha256()
+
+    def add(values):
+        values = np.asarray(values)
+        if values.dtype.kind == "f":
+            values = np.round(values, 6) + 0.0
+        elif values.dtype.kind in "US":
+            values = np.char.encode(values.astype(str))
+        h.update(np.ascontiguousarray(values).tobytes())
+
+    for demos in (bench.clean, *(bench.corrupted[s] for s in MISLEADING_SHARES), bench.reference,
+                  bench.test):
+        add(demos.states)
+        add(demos.actions)
+        add(demos.ids)
+        add(demos.episodes)
+    for share in MISLEADING_SHARES:
+        add(bench.labels[share]["misleading"].to_numpy(np.int64))
+        add(bench.labels[share]["angle_error"].to_numpy())
+    add(bench.truth)
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_the_default_benchmark_is_the_one_from_before_the_error_kinds(small, regime):
+    assert digest(small[regime]) == DEFAULT_DIGESTS[regime]
+    assert small[regime].errors == ("glitch",)
+    glitch = generated(regime, ("glitch",))
+    for share in MISLEADING_SHARES:
+        pd.testing.assert_frame_equal(glitch.labels[share], small[regime].labels[share])
+
+
+def corrupted_rows(bench, share):
+    labels = bench.labels[share]
+    return labels["misleading"].to_numpy() == 1, labels["kind"].to_numpy()
+
+
+@pytest.mark.parametrize(("regime", "errors"), KIND_CASES)
+def test_each_kind_changes_exactly_the_rows_its_labels_name(regime, errors):
+    bench = generated(regime, errors)
+    for share in MISLEADING_SHARES:
+        demos, labels = bench.corrupted[share], bench.labels[share]
+        misleading, kind = corrupted_rows(bench, share)
+        asked = round(share * SMALL_SIZES.train)
+        assert asked <= misleading.sum() < asked + FRAMES_PER_EPISODE
+        assert set(kind[misleading]) <= set(errors) and set(kind[~misleading]) == {""}
+        np.testing.assert_array_equal(demos.states[~misleading], bench.clean.states[~misleading])
+        np.testing.assert_array_equal(demos.actions[~misleading],
+                                      bench.clean.actions[~misleading])
+        state_kind = np.isin(kind, STATE_KINDS)
+        action_kind = misleading & ~state_kind
+        np.testing.assert_array_equal(demos.actions[state_kind], bench.clean.actions[state_kind])
+        np.testing.assert_array_equal(demos.states[action_kind], bench.clean.states[action_kind])
+        assert (demos.actions[action_kind] != bench.clean.actions[action_kind]).any(axis=1).all()
+        assert (demos.states[state_kind] != bench.clean.states[state_kind]).any(axis=1).all()
+        np.testing.assert_allclose(labels["angle_error"],
+                                   np.linalg.norm(demos.actions - bench.truth, axis=1))
+        np.testing.assert_allclose(labels["state_error"],
+                                   np.linalg.norm(demos.states - bench.clean.states, axis=1))
+        assert in_limits(demos.actions)
+
+
+@pytest.mark.parametrize(("regime", "errors"), KIND_CASES)
+def test_every_kind_keeps_the_sets_nested_with_the_same_corruption(regime, errors):
+    bench = generated(regime, errors)
+    for smaller, larger in zip(MISLEADING_SHARES, MISLEADING_SHARES[1:], strict=False):
+        inner, kind = corrupted_rows(bench, smaller)
+        outer, outer_kind = corrupted_rows(bench, larger)
+        assert outer[inner].all()
+        np.testing.assert_array_equal(outer_kind[inner], kind[inner])
+        for field in ("states", "actions"):
+            np.testing.assert_array_equal(getattr(bench.corrupted[smaller], field)[inner],
+                                          getattr(bench.corrupted[larger], field)[inner])
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_glitches_and_wrong_behaviours_record_another_behaviour_far_from_the_truth(regime):
+    for kind in ("glitch", "wrong-behaviour"):
+        labels = generated(regime, (kind,)).labels[0.32]
+        misleading = labels["misleading"] == 1
+        assert (labels["angle_error"][misleading] >= MIN_MISLEADING_DISTANCE).all()
+
+
+def runs(rows):
+    """Lengths of the runs of consecutive integers in sorted ``rows``."""
+    breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+    return np.diff(np.concatenate([[0], breaks, [len(rows)]]))
+
+
+@pytest.mark.parametrize("kind", ["wrong-behaviour", "mirror", "lag"])
+def test_run_kinds_corrupt_runs_of_consecutive_frames_of_an_episode(kind):
+    bench = generated("sessions", (kind,))
+    # Up to one run per episode at the smallest shares: each episode's rows are one run.
+    for share in MISLEADING_SHARES[:2]:
+        misleading, _ = corrupted_rows(bench, share)
+        for episode in np.unique(bench.clean.episodes[misleading]):
+            rows = np.flatnonzero(misleading & (bench.clean.episodes == episode))
+            assert len(runs(rows)) == 1 and len(rows) <= RUN_FRAMES[1]
+    misleading, _ = corrupted_rows(bench, 0.32)
+    assert np.median(runs(np.flatnonzero(misleading))) >= RUN_FRAMES[0]
+
+
+def test_a_wrong_behaviour_run_holds_one_pose():
+    bench = generated("sessions", ("wrong-behaviour",))
+    misleading, _ = corrupted_rows(bench, 0.02)
+    episodes = bench.clean.episodes
+    actions, truth = bench.corrupted[0.02].actions, bench.truth
+    for episode in np.unique(episodes[misleading]):
+        rows = np.flatnonzero(misleading & (episodes == episode))
+        spread = np.linalg.norm(actions[rows] - actions[rows].mean(0), axis=1)
+        assert spread.max() < 0.5 * np.linalg.norm(actions[rows] - truth[rows], axis=1).min()
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_mirror_records_the_mirror_image_of_the_clean_action(regime):
+    bench = generated(regime, ("mirror",))
+    misleading, _ = corrupted_rows(bench, 0.32)
+    np.testing.assert_array_equal(bench.corrupted[0.32].actions[misleading],
+                                  mirror_pose(bench.clean.actions[misleading]))
+
+
+def test_lag_records_the_clean_action_of_a_later_frame_of_the_same_episode():
+    bench = generated("sessions", ("lag",))
+    misleading, _ = corrupted_rows(bench, 0.32)
+    clean, episodes = bench.clean.actions, bench.clean.episodes
+    for row in np.flatnonzero(misleading):
+        later = [row + d for d in range(LAG_FRAMES[0], LAG_FRAMES[1] + 1)
+                 if episodes[row + d] == episodes[row]
+                 and np.array_equal(bench.corrupted[0.32].actions[row], clean[row + d])]
+        assert later, f"row {row} records no later frame's action"
+
+
+def test_lag_needs_the_sessions_regime():
+    with pytest.raises(DemoscrubError, match="'lag' needs the sessions regime: in 'iid' every"):
+        generate_benchmark("iid", small=True, errors=("glitch", "lag"))
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_careless_operators_record_whole_episodes_with_large_errors(regime):
+    bench = generated(regime, ("careless",))
+    misleading, _ = corrupted_rows(bench, 0.32)
+    frame = pd.DataFrame({"episode": bench.clean.episodes, "misleading": misleading})
+    assert (frame.groupby("episode")["misleading"].nunique() == 1).all()
+    error = bench.corrupted[0.32].actions[misleading] - bench.truth[misleading]
+    assert 0.8 * CARELESS_ERROR_STD < error.std() <= CARELESS_ERROR_STD
+
+
+def offset_of(bench, share, rows):
+    """The change from the clean actions that ``rows`` share on every joint, away from the
+    limits (where the robot stops short of it)."""
+    actions = bench.corrupted[share].actions[rows]
+    change = actions - bench.clean.actions[rows]
+    at_limit = (np.isclose(actions, HARDWARE_LIMITS[:, 0])
+                | np.isclose(actions, HARDWARE_LIMITS[:, 1]))
+    offset = np.nanmedian(np.where(at_limit, np.nan, change), axis=0)
+    np.testing.assert_allclose(change[~at_limit], np.broadcast_to(offset, change.shape)[~at_limit],
+                               atol=1e-12)
+    return offset
+
+
+def test_an_offset_demonstrator_shifts_whole_episodes_of_one_performer_on_a_few_joints():
+    bench = generated("sessions", ("offset",))
+    performer = bench.clean.extra["performer"].to_numpy()
+    for share in MISLEADING_SHARES:
+        misleading, _ = corrupted_rows(bench, share)
+        frame = pd.DataFrame({"episode": bench.clean.episodes, "misleading": misleading})
+        assert (frame.groupby("episode")["misleading"].nunique() == 1).all()
+        if share <= 0.16:
+            assert len(set(performer[misleading])) == 1
+        for who in set(performer[misleading]):
+            offset = offset_of(bench, share, misleading & (performer == who))
+            moved = np.flatnonzero(offset)
+            assert OFFSET_JOINTS[0] <= len(moved) <= OFFSET_JOINTS[1]
+            np.testing.assert_allclose(np.abs(offset[moved]), OFFSET_RAD)
+
+
+def test_in_iid_one_offset_demonstrator_records_scattered_demonstrations():
+    bench = generated("iid", ("offset",))
+    misleading, _ = corrupted_rows(bench, 0.32)
+    moved = np.flatnonzero(offset_of(bench, 0.32, misleading))
+    assert OFFSET_JOINTS[0] <= len(moved) <= OFFSET_JOINTS[1]
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_a_swap_exchanges_left_and_right_in_the_state_and_keeps_the_action(regime):
+    bench = generated(regime, ("swap",))
+    demos = bench.corrupted[0.32]
+    misleading, _ = corrupted_rows(bench, 0.32)
+    np.testing.assert_array_equal(demos.states[misleading],
+                                  swap_sides(bench.clean.states[misleading]))
+    np.testing.assert_array_equal(demos.actions, bench.clean.actions)
+    column = {name: j for j, name in enumerate(STATE_NAMES)}
+    left, right = column["state.LShoulder_x"], column["state.RShoulder_x"]
+    assert (demos.states[misleading, left] < demos.states[misleading, right]).all()
+
+
+@pytest.mark.parametrize("regime", REGIMES)
+def test_a_snap_moves_one_elbow_or_wrist_onto_the_other_arms(regime):
+    bench = generated(regime, ("snap",))
+    demos = bench.corrupted[0.32]
+    misleading, _ = corrupted_rows(bench, 0.32)
+    np.testing.assert_array_equal(demos.actions, bench.clean.actions)
+    before = bench.clean.states[misleading].reshape(-1, 6, 2)
+    after = demos.states[misleading].reshape(-1, 6, 2)
+    moved = (before != after).any(axis=2)
+    assert (moved.sum(axis=1) == 1).all()
+    keypoint = moved.argmax(axis=1)
+    assert set(keypoint) <= set(SNAP_KEYPOINTS)
+    rows = np.arange(len(keypoint))
+    twin = after[rows, np.asarray(OTHER_SIDE)[keypoint]]
+    assert (np.linalg.norm(after[rows, keypoint] - twin, axis=1)
+            < 5 * KEYPOINT_NOISE_PX["Wrist"]).all()
+    assert (bench.labels[0.32]["state_error"][misleading] > 10).all()
+
+
+@pytest.mark.parametrize(("regime", "errors"), KIND_CASES[-2:])
+def test_mixed_kinds_share_the_misleading_rows_about_equally(regime, errors):
+    bench = generated(regime, errors)
+    for share in MISLEADING_SHARES:
+        misleading, kind = corrupted_rows(bench, share)
+        counts = pd.Series(kind[misleading]).value_counts().reindex(list(errors), fill_value=0)
+        assert counts.max() - counts.min() <= FRAMES_PER_EPISODE, counts.to_dict()
+
+
+def test_error_kinds_are_seeded():
+    again = generate_benchmark("sessions", small=True, seed=0, errors=ERROR_KINDS)
+    first = generated("sessions", ERROR_KINDS)
+    for share in MISLEADING_SHARES:
+        pd.testing.assert_frame_equal(again.labels[share], first.labels[share])
+        pd.testing.assert_frame_equal(again.corrupted[share].to_frame(),
+                                      first.corrupted[share].to_frame())
+    other = generate_benchmark("sessions", small=True, seed=1, errors=ERROR_KINDS)
+    assert not (other.labels[0.08]["kind"] == first.labels[0.08]["kind"]).all()
+
+
+def test_the_order_and_repetition_of_kinds_do_not_matter():
+    bench = generate_benchmark("sessions", small=True, errors=("swap", "lag", "swap"))
+    assert bench.errors == ("lag", "swap")
+    pd.testing.assert_frame_equal(bench.labels[0.16],
+                                  generate_benchmark("sessions", small=True,
+                                                     errors=("lag", "swap")).labels[0.16])
+
+
+def test_an_unknown_error_kind_is_a_user_error_listing_the_kinds():
+    with pytest.raises(DemoscrubError, match="unknown error kind 'typo'; expected one or more of "
+                       + ", ".join(ERROR_KINDS)):
+        generate_benchmark("sessions", small=True, errors=("mirror", "typo"))
+    with pytest.raises(DemoscrubError, match="no error kind"):
+        generate_benchmark("sessions", small=True, errors=())
 
 
 # --- command line -----------------------------------------------------------------------------
@@ -386,3 +696,30 @@ def test_command_rejects_a_file_as_output_folder(tmp_path):
     result = CliRunner().invoke(benchmark, ["nao-imitation", "--out", str(target), "--small", "-q"])
     assert isinstance(result.exception, DemoscrubError)
     assert "not a folder" in str(result.exception)
+
+
+def test_command_mixes_the_error_kinds_it_is_given(tmp_path):
+    result = CliRunner().invoke(benchmark, [
+        "nao-imitation", "--out", str(tmp_path), "--small", "--regime", "sessions",
+        "--errors", "lag, mirror,swap", "-q"])
+    assert result.exit_code == 0, result.output
+    labels = pd.read_csv(tmp_path / "sessions" / "labels_32.csv", keep_default_na=False)
+    assert set(labels["kind"]) == {"", "lag", "mirror", "swap"}
+    meta = json.loads((tmp_path / "sessions" / "benchmark.json").read_text())
+    assert meta["errors"] == ["mirror", "lag", "swap"]
+    assert sum(meta["misleading_counts_by_kind"]["32"].values()) == meta["misleading_counts"]["32"]
+    readme = (tmp_path / "sessions" / "README.md").read_text()
+    assert "`lag`" in readme and "`glitch`" not in readme
+
+
+@pytest.mark.parametrize(("errors", "message"), [
+    ("mirror,typo", "--errors: unknown error kind 'typo'; expected one or more of glitch, "),
+    ("lag", "--errors: error kind 'lag' needs the sessions regime: in 'iid' every"),
+])
+def test_command_rejects_bad_error_kinds_before_writing(tmp_path, errors, message):
+    result = CliRunner().invoke(benchmark, ["nao-imitation", "--out", str(tmp_path / "b"),
+                                            "--small", "--errors", errors, "-q"])
+    assert isinstance(result.exception, DemoscrubError)
+    assert str(result.exception).startswith(message)
+    assert "\n" not in str(result.exception)
+    assert not (tmp_path / "b").exists()

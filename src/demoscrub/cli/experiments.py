@@ -11,7 +11,13 @@ import click
 
 from demoscrub.detectors.registry import DEFAULT_DETECTOR
 from demoscrub.errors import DemoscrubError
-from demoscrub.experiments.generator import REGIMES, generate_benchmark, write_benchmark
+from demoscrub.experiments.generator import (
+    ERROR_KINDS,
+    REGIMES,
+    check_errors,
+    generate_benchmark,
+    write_benchmark,
+)
 from demoscrub.policies.nao_imitation import NaoImitationPolicy
 from demoscrub.progress import progress_bar
 
@@ -30,17 +36,28 @@ def benchmark() -> None:
 @click.option("--small", is_flag=True, help="720 training, 240 reference and 240 test "
               "demonstrations instead of the paper's 7200, 2292 and 2214.")
 @click.option("--seed", default=0, show_default=True, help="Seed of every random choice.")
+@click.option("--errors", default="glitch", show_default=True,
+              help="Kinds of misleading demonstrations, comma-separated, mixed in about equal "
+              f"shares: {', '.join(ERROR_KINDS)} (lag: sessions regime only; see "
+              "docs/benchmark.md).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
-def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, quiet: bool) -> None:
+def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: str,
+                  quiet: bool) -> None:
     """The behaviour-imitation task of the paper, simulated: keypoints of a performer -> 8 Nao arm
     angles; clean and 2-32 % misleading training sets, a teacher's reference and test sets."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DemoscrubError(f"--out {out_dir}: exists and is not a folder")
     regimes = REGIMES if regime == "both" else (regime,)
+    kinds = tuple(kind.strip() for kind in errors.split(",") if kind.strip())
+    try:
+        for name in regimes:
+            check_errors(kinds, name)
+    except DemoscrubError as exc:
+        raise DemoscrubError(f"--errors: {exc}") from None
     with progress_bar("nao-imitation", total=len(regimes), quiet=quiet) as bar:
         for name in regimes:
             bar.update(info=name)
-            bench = generate_benchmark(name, small=small, seed=seed)
+            bench = generate_benchmark(name, small=small, seed=seed, errors=kinds)
             paths = write_benchmark(bench, out_dir / name)
             bar.advance()
             click.echo(f"{out_dir / name}: {len(paths)} files (train {len(bench.clean)}, "

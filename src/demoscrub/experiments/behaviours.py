@@ -111,6 +111,13 @@ def mirror_arm(left_angles: np.ndarray) -> np.ndarray:
     return np.asarray(left_angles) * MIRROR
 
 
+def mirror_pose(angles: np.ndarray) -> np.ndarray:
+    """8-angle poses ``[..., 8]`` of the mirror image of ``angles``: the arms exchanged, each
+    mirrored by :func:`mirror_arm` (pitch kept, rolls and yaw negated)."""
+    angles = np.asarray(angles)
+    return np.concatenate([mirror_arm(angles[..., 4:]), mirror_arm(angles[..., :4])], axis=-1)
+
+
 def _table(field: str, behaviours: tuple[Behaviour, ...]) -> np.ndarray:
     """``[B, 8]`` of a primitive field for both arms; only means change sign on the right, spreads
     and amplitudes are magnitudes."""

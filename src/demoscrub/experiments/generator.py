@@ -21,18 +21,24 @@ Two recording regimes:
     of showing each behaviour (a style offset on its mean). Reference and test sets are recorded
     in sessions of their own, with performers found in no other set.
 
-Misleading demonstrations replace the actions of single captures: the rows to corrupt are taken
-round-robin over the episodes in random order, so each episode holds at most one misleading
-capture until the share exceeds one per episode (above 1/8 with 8 frames an episode) and then
-they spread evenly. The sets are nested: the misleading rows of a smaller share are misleading,
-with the same actions, in every larger share.
+Misleading demonstrations are drawn as corruption units of the kinds in :data:`ERROR_KINDS`
+(``docs/benchmark.md`` describes each): single captures (``glitch``, ``swap``, ``snap``), runs of
+consecutive frames of an episode (``wrong-behaviour``, ``mirror``, ``lag``) or whole episodes
+(``careless``, ``offset``). Each kind puts its units in a seeded random order; with several kinds
+the episodes are first dealt to the kinds, so that units never overlap, and the units are then
+taken from the kind with the fewest misleading rows so far until the share of rows is reached.
+The sets are nested: the misleading rows of a smaller share are misleading, with the same
+corruption, in every larger share. Single captures are taken round-robin over the episodes in
+random order, so each episode holds at most one until the share exceeds one per episode (above
+1/8 with 8 frames an episode) and then they spread evenly.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,14 +52,19 @@ from demoscrub.experiments.behaviours import (
     BEHAVIOUR_NAMES,
     behaviour_motions,
     behaviour_spreads,
+    mirror_pose,
     sample_behaviours,
     sample_poses,
 )
 from demoscrub.experiments.performer import (
+    OTHER_SIDE,
+    SNAP_KEYPOINTS,
     STATE_NAMES,
     observe,
     sample_bodies,
     sample_cameras,
+    snap_keypoints,
+    swap_sides,
 )
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
 
@@ -64,6 +75,22 @@ MISLEADING_SHARES: tuple[float, ...] = (0.02, 0.04, 0.08, 0.16, 0.32)
 MIN_MISLEADING_DISTANCE = 1.0
 #: Rounds of redrawing misleading candidates before a minimum distance counts as unreachable.
 MISLEADING_DRAWS = 100
+
+#: The kinds of misleading demonstrations (see docs/benchmark.md); ``glitch`` is the default.
+ERROR_KINDS: tuple[str, ...] = (
+    "glitch", "wrong-behaviour", "mirror", "lag", "careless", "offset", "swap", "snap"
+)
+#: Frames (least, most) of one run of ``wrong-behaviour``, ``mirror`` and ``lag``.
+RUN_FRAMES = (2, 4)
+#: Frames (least, most) from a ``lag`` capture to the later frame whose action it records.
+LAG_FRAMES = (2, 3)
+#: Per-joint error standard deviation (rad) of a ``careless`` operator.
+CARELESS_ERROR_STD = 0.35
+#: Size (rad) of an ``offset`` demonstrator's systematic error, on (least, most) joints.
+OFFSET_RAD = 0.5
+OFFSET_JOINTS = (2, 3)
+#: Least distance (px) a ``snap`` keypoint moves: nearer twins are no visible error.
+MIN_SNAP_PX = 20.0
 
 
 @dataclass(frozen=True)
@@ -122,8 +149,11 @@ class NaoBenchmark:
     """The generated sets: clean and corrupted training sets, labels, reference and test sets.
 
     ``labels[share]`` has one row per training demonstration of ``corrupted[share]``: ``id``,
-    ``misleading`` (0/1) and ``angle_error`` (Euclidean distance, rad, between the recorded and
-    the true angles). ``truth`` holds the true angles of the training demonstrations.
+    ``misleading`` (0/1; a wrong state with a correct action is misleading too), ``kind`` (its
+    error kind, ``""`` when clean), ``angle_error`` (Euclidean distance, rad, between the recorded
+    and the true angles) and ``state_error`` (Euclidean distance, px over the 12 coordinates,
+    between the recorded and the clean state). ``truth`` holds the true angles of the training
+    demonstrations; ``errors`` the error kinds drawn.
     """
 
     clean: DemoSet
@@ -134,6 +164,7 @@ class NaoBenchmark:
     regime: str
     seed: int
     truth: np.ndarray = field(repr=False)
+    errors: tuple[str, ...] = ("glitch",)
 
 
 def kinesthetic_actions(
@@ -173,28 +204,36 @@ def misleading_actions(
     error_std: np.ndarray,
     rng: np.random.Generator,
     min_distance: float = MIN_MISLEADING_DISTANCE,
+    run: np.ndarray | None = None,
 ) -> np.ndarray:
     """Recorded angles ``[n, 8]`` of another behaviour's pose for each row, each at least
     ``min_distance`` (Euclidean, rad) from its true angles after the demonstrator's error.
 
-    Candidates are drawn with the behaviours' frequencies and redrawn until they qualify.
+    The rows of one ``run`` ``[n]`` (every row its own run by default) record one pose, with
+    the demonstrator's error shared as within an episode. Candidates are drawn with the
+    behaviours' frequencies and redrawn, a run at a time, until every row of the run qualifies.
     """
+    _, index = np.unique(np.arange(len(true_angles)) if run is None else run, return_inverse=True)
     recorded = np.empty_like(true_angles)
-    todo = np.arange(len(true_angles))
+    todo = np.arange(index.max() + 1 if len(index) else 0)
     for _ in range(MISLEADING_DRAWS):
+        rows = np.flatnonzero(np.isin(index, todo))
+        which = np.searchsorted(todo, index[rows])
         other = sample_behaviours(len(todo), rng)
         candidate = kinesthetic_actions(
-            sample_poses(other, rng), error_std[todo], np.arange(len(todo)), rng
+            sample_poses(other, rng)[which], error_std[rows], index[rows], rng
         )
-        distance = np.linalg.norm(candidate - true_angles[todo], axis=1)
-        far = (other != behaviour[todo]) & (distance >= min_distance)
-        recorded[todo[far]] = candidate[far]
-        todo = todo[~far]
+        distance = np.linalg.norm(candidate - true_angles[rows], axis=1)
+        bad = (other[which] == behaviour[rows]) | (distance < min_distance)
+        run_bad = np.bincount(which, weights=bad, minlength=len(todo)) > 0
+        recorded[rows[~run_bad[which]]] = candidate[~run_bad[which]]
+        todo = todo[run_bad]
         if not len(todo):
             return recorded
     raise DemoscrubError(
-        f"no pose of another behaviour lies {min_distance} rad from the pose of row {todo[0]} "
-        f"in {MISLEADING_DRAWS} draws; use a smaller minimum distance"
+        f"no pose of another behaviour lies {min_distance} rad from the pose of row "
+        f"{np.flatnonzero(index == todo[0])[0]} in {MISLEADING_DRAWS} draws; use a smaller "
+        "minimum distance"
     )
 
 
@@ -240,6 +279,261 @@ def record_sessions(
     return Recording(angles, episode_behaviour[episode], episode, states, error_std, performer)
 
 
+def check_errors(errors: Sequence[str], regime: str) -> tuple[str, ...]:
+    """The error kinds ``errors`` for ``regime``, each once, in the order of :data:`ERROR_KINDS`.
+
+    Raises a :class:`DemoscrubError` for an unknown kind, for none, and for ``lag`` in ``iid``.
+    """
+    errors = (errors,) if isinstance(errors, str) else tuple(errors)
+    unknown = [kind for kind in errors if kind not in ERROR_KINDS]
+    if unknown or not errors:
+        got = f"unknown error kind {unknown[0]!r}" if unknown else "no error kind"
+        raise DemoscrubError(f"{got}; expected one or more of {', '.join(ERROR_KINDS)}")
+    if "lag" in errors and regime != "sessions":
+        raise DemoscrubError(
+            f"error kind 'lag' needs the sessions regime: in {regime!r} every demonstration is "
+            "a recording of its own, with no later frame to lag behind"
+        )
+    return tuple(kind for kind in ERROR_KINDS if kind in errors)
+
+
+@dataclass(frozen=True)
+class _Corruption:
+    """The misleading training demonstrations of every share, in the order they turn misleading.
+
+    ``rows`` ``[m]`` index the training set; ``kind`` ``[m]``, ``actions`` ``[m, 8]`` and
+    ``states`` ``[m, 12]`` are what they record; ``unit_ends`` ``[u]`` are the row counts at the
+    end of each corruption unit.
+    """
+
+    rows: np.ndarray
+    kind: np.ndarray
+    actions: np.ndarray
+    states: np.ndarray
+    unit_ends: np.ndarray
+
+    def prefix(self, rows: int) -> int:
+        """Length of the shortest run of whole units from the start with ``rows`` rows or more."""
+        return int(self.unit_ends[np.searchsorted(self.unit_ends, rows)]) if rows > 0 else 0
+
+
+Rng = np.random.Generator
+
+
+def _frames(episode: np.ndarray) -> np.ndarray:
+    """Position of each row among the rows of its episode, in row order."""
+    _, index = np.unique(episode, return_inverse=True)
+    counts = np.bincount(index)
+    frame = np.empty(len(episode), dtype=int)
+    frame[np.argsort(index, kind="stable")] = (
+        np.arange(len(episode)) - np.repeat(np.cumsum(counts) - counts, counts)
+    )
+    return frame
+
+
+def _split(rows: np.ndarray, group: np.ndarray) -> list[np.ndarray]:
+    """``rows`` split by ``group`` codes 0..g-1, each part in row order."""
+    return np.split(rows[np.argsort(group, kind="stable")], np.cumsum(np.bincount(group))[:-1])
+
+
+def _episode_units(rows: np.ndarray, train: Recording) -> list[np.ndarray]:
+    """The whole episodes among ``rows``, in the order of their codes."""
+    return _split(rows, np.unique(train.episode[rows], return_inverse=True)[1])
+
+
+def _single_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+                  rng: Rng) -> list[np.ndarray]:
+    return np.split(rows[misleading_order(train.episode[rows], rng)], len(rows))
+
+
+def _run_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+               rng: Rng) -> list[np.ndarray]:
+    """Runs of :data:`RUN_FRAMES` consecutive frames that partition each episode's ``rows``, one
+    run of every episode (episodes in random order) before a second run of any."""
+    _, index = np.unique(train.episode[rows], return_inverse=True)
+    frame = _frames(train.episode[rows])
+    low, high = RUN_FRAMES
+    lengths = rng.integers(low, high + 1, size=(index.max() + 1, frame.max() // low + 1))
+    run_in_episode = (frame[:, None] >= np.cumsum(lengths, axis=1)[index]).sum(axis=1)
+    codes, run = np.unique(index * lengths.shape[1] + run_in_episode, return_inverse=True)
+    units = _split(rows, run)
+    return [units[i] for i in misleading_order(codes // lengths.shape[1], rng)]
+
+
+def _mirror_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+                  rng: Rng) -> list[np.ndarray]:
+    # Mirroring a symmetric pose changes little: the runs it moves far from the truth come first.
+    units = _run_units(rows, train, clean, rng)
+    far_row = (np.linalg.norm(mirror_pose(clean) - train.true_angles, axis=1)
+               >= MIN_MISLEADING_DISTANCE)
+    far = [bool(far_row[u].all()) for u in units]
+    return ([u for u, f in zip(units, far, strict=True) if f]
+            + [u for u, f in zip(units, far, strict=True) if not f])
+
+
+def _lag_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+               rng: Rng) -> list[np.ndarray]:
+    # The frames of an episode are consecutive rows: a frame's later frames are the next rows.
+    later = np.minimum(rows + LAG_FRAMES[1], len(train.episode) - 1)
+    has_later = (rows + LAG_FRAMES[1] < len(train.episode)) & (
+        train.episode[later] == train.episode[rows])
+    return _run_units(rows[has_later], train, clean, rng)
+
+
+def _careless_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+                    rng: Rng) -> list[np.ndarray]:
+    units = _episode_units(rows, train)
+    return [units[i] for i in rng.permutation(len(units))]
+
+
+def _offset_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+                  rng: Rng) -> list[np.ndarray]:
+    """Whole episodes, all of one performer's (in random order) before another's; in ``iid`` one
+    offset demonstrator records all the rows."""
+    units = _episode_units(rows, train)
+    first = np.array([u[0] for u in units])
+    performer = (np.zeros(len(first), dtype=int) if train.performer is None
+                 else np.unique(train.performer[first], return_inverse=True)[1])
+    order = np.lexsort((rng.permutation(len(units)),
+                        rng.permutation(performer.max() + 1)[performer]))
+    return [units[i] for i in order]
+
+
+def _snap_distances(states: np.ndarray) -> np.ndarray:
+    """Distance (px) ``[n, 4]`` from each of SNAP_KEYPOINTS to its twin on the other arm."""
+    points = states.reshape(len(states), -1, 2)
+    twins = [OTHER_SIDE[k] for k in SNAP_KEYPOINTS]
+    return np.linalg.norm(points[:, list(SNAP_KEYPOINTS)] - points[:, twins], axis=2)
+
+
+def _snap_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
+                rng: Rng) -> list[np.ndarray]:
+    movable = (_snap_distances(train.states[rows]) >= MIN_SNAP_PX).any(axis=1)
+    return _single_units(rows[movable], train, clean, rng)
+
+
+Recorded = tuple[np.ndarray, np.ndarray]
+
+
+def _record_glitch(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                   rng: Rng) -> Recorded:
+    return misleading_actions(train.true_angles[rows], train.behaviour[rows],
+                              train.error_std[rows], rng), train.states[rows]
+
+
+def _record_wrong_behaviour(rows: np.ndarray, unit: np.ndarray, train: Recording,
+                            clean: np.ndarray, rng: Rng) -> Recorded:
+    return misleading_actions(train.true_angles[rows], train.behaviour[rows],
+                              train.error_std[rows], rng, run=unit), train.states[rows]
+
+
+def _record_mirror(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                   rng: Rng) -> Recorded:
+    return mirror_pose(clean[rows]), train.states[rows]
+
+
+def _record_lag(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                rng: Rng) -> Recorded:
+    delay = rng.integers(LAG_FRAMES[0], LAG_FRAMES[1] + 1, size=unit.max() + 1)[unit]
+    return clean[rows + delay], train.states[rows]
+
+
+def _record_careless(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                     rng: Rng) -> Recorded:
+    return kinesthetic_actions(train.true_angles[rows], np.full(len(rows), CARELESS_ERROR_STD),
+                               train.episode[rows], rng), train.states[rows]
+
+
+def _record_offset(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                   rng: Rng) -> Recorded:
+    group = (np.zeros(len(rows), dtype=int) if train.performer is None
+             else np.unique(train.performer[rows], return_inverse=True)[1])
+    offset = np.zeros((group.max() + 1, len(JOINT_NAMES)))
+    for demonstrator in offset:
+        joints = rng.choice(len(JOINT_NAMES), replace=False,
+                            size=rng.integers(OFFSET_JOINTS[0], OFFSET_JOINTS[1] + 1))
+        demonstrator[joints] = OFFSET_RAD * rng.choice([-1.0, 1.0], size=len(joints))
+    return clip_to(clean[rows] + offset[group], HARDWARE_LIMITS), train.states[rows]
+
+
+def _record_swap(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                 rng: Rng) -> Recorded:
+    return clean[rows], swap_sides(train.states[rows])
+
+
+def _record_snap(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
+                 rng: Rng) -> Recorded:
+    choice = rng.random((len(rows), len(SNAP_KEYPOINTS)))
+    choice[_snap_distances(train.states[rows]) < MIN_SNAP_PX] = -1.0
+    keypoint = np.asarray(SNAP_KEYPOINTS)[choice.argmax(axis=1)]
+    return clean[rows], snap_keypoints(train.states[rows], keypoint, rng)
+
+
+Units = Callable[[np.ndarray, Recording, np.ndarray, Rng], list[np.ndarray]]
+Record = Callable[[np.ndarray, np.ndarray, Recording, np.ndarray, Rng], Recorded]
+
+#: Per error kind: its units among the rows it is dealt (in the order they turn misleading), and
+#: what the rows of its taken units record (actions, states); ``unit`` numbers each row's unit.
+_KINDS: dict[str, tuple[Units, Record]] = {
+    "glitch": (_single_units, _record_glitch),
+    "wrong-behaviour": (_run_units, _record_wrong_behaviour),
+    "mirror": (_mirror_units, _record_mirror),
+    "lag": (_lag_units, _record_lag),
+    "careless": (_careless_units, _record_careless),
+    "offset": (_offset_units, _record_offset),
+    "swap": (_single_units, _record_swap),
+    "snap": (_snap_units, _record_snap),
+}
+
+
+def _corrupt(train: Recording, clean_actions: np.ndarray, errors: tuple[str, ...], count: int,
+             rng: Rng) -> _Corruption:
+    """Misleading demonstrations of the kinds ``errors`` (checked), whole units until ``count``
+    rows or more.
+
+    With several kinds the episodes are dealt to the kinds first (in random order, round-robin),
+    so that no two units share a row; then the next unit always comes from the kind with the
+    fewest misleading rows so far (ties in the order of :data:`ERROR_KINDS`), which keeps the
+    kinds' shares of the misleading rows about equal whatever the sizes of their units.
+    """
+    _, index = np.unique(train.episode, return_inverse=True)
+    owner = np.zeros(index.max() + 1, dtype=int)
+    if len(errors) > 1:
+        owner[rng.permutation(len(owner))] = np.arange(len(owner)) % len(errors)
+    units = [_KINDS[kind][0](np.flatnonzero(owner[index] == k), train, clean_actions, rng)
+             for k, kind in enumerate(errors)]
+    taken: list[list[np.ndarray]] = [[] for _ in errors]
+    rows_taken = [0] * len(errors)
+    dealt = []  # (kind, unit size) of each unit taken, in the order taken
+    while sum(rows_taken) < count:
+        live = [k for k in range(len(errors)) if len(taken[k]) < len(units[k])]
+        if not live:
+            raise DemoscrubError(
+                f"error kinds {', '.join(errors)} have units for only {sum(rows_taken)} of the "
+                f"{count} training demonstrations asked for; mix in more kinds"
+            )
+        k = min(live, key=lambda k: (rows_taken[k], k))
+        taken[k].append(units[k][len(taken[k])])
+        rows_taken[k] += len(taken[k][-1])
+        dealt.append((k, len(taken[k][-1])))
+    recorded = {}
+    for k, kind in enumerate(errors):
+        if taken[k]:
+            rows = np.concatenate(taken[k])
+            unit = np.repeat(np.arange(len(taken[k])), [len(u) for u in taken[k]])
+            recorded[k] = (rows, *_KINDS[kind][1](rows, unit, train, clean_actions, rng))
+    # Each kind recorded its units in the order taken: interleave them back in that order.
+    cursor, parts = [0] * len(errors), []
+    for k, size in dealt:
+        parts.append((k, slice(cursor[k], cursor[k] + size)))
+        cursor[k] += size
+    rows, actions, states = (np.concatenate([recorded[k][j][part] for k, part in parts])
+                             for j in range(3))
+    kind = np.concatenate([np.full(part.stop - part.start, errors[k]) for k, part in parts])
+    ends = np.cumsum([size for _, size in dealt])
+    return _Corruption(rows, kind, actions, states, ends)
+
+
 def _demoset(prefix: str, recording: Recording, actions: np.ndarray, regime: str) -> DemoSet:
     n = len(actions)
     extra = {"behaviour": np.asarray(BEHAVIOUR_NAMES)[recording.behaviour]}
@@ -257,7 +551,12 @@ def _demoset(prefix: str, recording: Recording, actions: np.ndarray, regime: str
     )
 
 
-def generate_benchmark(regime: str = "iid", small: bool = False, seed: int = 0) -> NaoBenchmark:
+def generate_benchmark(
+    regime: str = "iid",
+    small: bool = False,
+    seed: int = 0,
+    errors: Sequence[str] = ("glitch",),
+) -> NaoBenchmark:
     """Generate the clean and corrupted training sets, the reference and the test set.
 
     Parameters
@@ -268,9 +567,13 @@ def generate_benchmark(regime: str = "iid", small: bool = False, seed: int = 0) 
         Sizes of :data:`SMALL_SIZES` instead of the paper's :data:`PAPER_SIZES`.
     seed
         Seed of every random choice; the same seed gives the same benchmark.
+    errors
+        Kinds of misleading demonstrations, from :data:`ERROR_KINDS`, mixed in about equal
+        shares; ``lag`` needs the ``sessions`` regime.
     """
     if regime not in REGIMES:
         raise DemoscrubError(f"unknown regime {regime!r}; expected one of {', '.join(REGIMES)}")
+    errors = check_errors(errors, regime)
     sizes = SMALL_SIZES if small else PAPER_SIZES
     train_rng, reference_rng, test_rng, misleading_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
@@ -290,23 +593,25 @@ def generate_benchmark(regime: str = "iid", small: bool = False, seed: int = 0) 
         train.true_angles, train.error_std, train.episode, train_rng
     )
     clean = _demoset("train", train, clean_actions, regime)
-    order = misleading_order(train.episode, misleading_rng)
-    most = order[: round(max(MISLEADING_SHARES) * sizes.train)]
-    wrong = misleading_actions(
-        train.true_angles[most], train.behaviour[most], train.error_std[most], misleading_rng
-    )
+    corruption = _corrupt(train, clean_actions, errors, round(max(MISLEADING_SHARES) * sizes.train),
+                          misleading_rng)
     corrupted, labels = {}, {}
     for share in MISLEADING_SHARES:
-        count = round(share * sizes.train)
-        actions = clean_actions.copy()
-        actions[most[:count]] = wrong[:count]
+        taken = slice(corruption.prefix(round(share * sizes.train)))
+        rows = corruption.rows[taken]
+        actions, states = clean_actions.copy(), train.states.copy()
+        actions[rows], states[rows] = corruption.actions[taken], corruption.states[taken]
         misleading = np.zeros(sizes.train, dtype=int)
-        misleading[most[:count]] = 1
-        corrupted[share] = _demoset("train", train, actions, regime)
+        misleading[rows] = 1
+        kind = np.full(sizes.train, "", dtype=object)
+        kind[rows] = corruption.kind[taken]
+        corrupted[share] = _demoset("train", replace(train, states=states), actions, regime)
         labels[share] = pd.DataFrame({
             "id": corrupted[share].ids,
             "misleading": misleading,
+            "kind": kind,
             "angle_error": np.linalg.norm(actions - train.true_angles, axis=1),
+            "state_error": np.linalg.norm(states - train.states, axis=1),
         })
     return NaoBenchmark(
         clean=clean,
@@ -326,6 +631,7 @@ def generate_benchmark(regime: str = "iid", small: bool = False, seed: int = 0) 
         regime=regime,
         seed=seed,
         truth=train.true_angles,
+        errors=errors,
     )
 
 
@@ -345,6 +651,20 @@ def benchmark_metadata(bench: NaoBenchmark) -> dict:
         "misleading_shares": list(MISLEADING_SHARES),
         "misleading_counts": {share_tag(s): int(frame["misleading"].sum())
                               for s, frame in bench.labels.items()},
+        "errors": list(bench.errors),
+        "misleading_counts_by_kind": {
+            share_tag(s): {kind: int((frame["kind"] == kind).sum()) for kind in bench.errors}
+            for s, frame in bench.labels.items()
+        },
+        "error_settings": {
+            "min_misleading_distance_rad": MIN_MISLEADING_DISTANCE,
+            "run_frames": list(RUN_FRAMES),
+            "lag_frames": list(LAG_FRAMES),
+            "careless_error_std_rad": CARELESS_ERROR_STD,
+            "offset_rad": OFFSET_RAD,
+            "offset_joints": list(OFFSET_JOINTS),
+            "min_snap_px": MIN_SNAP_PX,
+        },
         "min_misleading_distance_rad": MIN_MISLEADING_DISTANCE,
         "state_columns": list(STATE_NAMES),
         "action_columns": list(ACTION_NAMES),
@@ -362,14 +682,29 @@ README = """# Nao behaviour-imitation benchmark ({regime}, seed {seed})
 Generated by `demoscrub benchmark nao-imitation`; see docs/benchmark.md for the model.
 
 - `train_clean.csv`: {train} training demonstrations by ordinary humans (kinesthetic teaching).
-- `train_XX.csv`: the same states with XX % of the actions replaced by misleading ones;
-  `labels_XX.csv`: per demonstration `id`, `misleading` (0/1), `angle_error` (rad, Euclidean
-  distance of the recorded from the true 8 angles; misleading ones are >= {min_distance}).
+- `train_XX.csv`: the same demonstrations with XX % of them misleading, of the error kinds below;
+  `labels_XX.csv`: per demonstration `id`, `misleading` (0/1), `kind` (the error kind, empty when
+  clean), `angle_error` (rad, Euclidean distance of the recorded from the true 8 angles) and
+  `state_error` (px, Euclidean distance of the recorded from the clean keypoints).
 - `reference.csv` ({reference}) and `test.csv` ({test}): demonstrations by the teacher.
 - Columns: `id`, `episode`, `state.*` (keypoint pixels), `action.*` (Nao angles, rad),
   `behaviour` (the behaviour the performer shows){performer}.
-- `benchmark.json`: sizes, counts and generation settings.
+- `benchmark.json`: sizes, counts (per error kind too) and generation settings.
+
+Error kinds, in about equal shares of the misleading demonstrations:
+{errors}
 """
+
+ERROR_DESCRIPTIONS = {
+    "glitch": "single captures record another behaviour's pose (>= {min_distance} rad away)",
+    "wrong-behaviour": "runs of consecutive frames record another behaviour's pose",
+    "mirror": "runs of frames record the mirror image of the pose (the arms exchanged)",
+    "lag": "runs of frames record the action of a frame {lag} frames later",
+    "careless": "whole episodes by a careless operator ({careless} rad error per angle)",
+    "offset": "whole episodes of a demonstrator {offset} rad off on {joints} joints",
+    "swap": "single captures whose keypoints have left and right exchanged",
+    "snap": "single captures with an elbow or wrist keypoint on the other arm's",
+}
 
 
 def write_benchmark(bench: NaoBenchmark, out_dir: str | Path) -> list[Path]:
@@ -394,10 +729,14 @@ def write_benchmark(bench: NaoBenchmark, out_dir: str | Path) -> list[Path]:
     demoset("reference.csv", bench.reference)
     demoset("test.csv", bench.test)
     write_text(out_dir / "benchmark.json", json.dumps(benchmark_metadata(bench), indent=2) + "\n")
+    settings = {"min_distance": MIN_MISLEADING_DISTANCE, "lag": "{}-{}".format(*LAG_FRAMES),
+                "careless": CARELESS_ERROR_STD, "offset": OFFSET_RAD,
+                "joints": "{}-{}".format(*OFFSET_JOINTS)}
+    errors = "\n".join(f"- `{kind}`: {ERROR_DESCRIPTIONS[kind].format(**settings)}."
+                       for kind in bench.errors)
     write_text(out_dir / "README.md", README.format(
         regime=bench.regime, seed=bench.seed, train=len(bench.clean),
-        reference=len(bench.reference), test=len(bench.test),
-        min_distance=MIN_MISLEADING_DISTANCE,
+        reference=len(bench.reference), test=len(bench.test), errors=errors,
         performer=", `performer`" if bench.regime == "sessions" else "",
     ))
     return [*written, out_dir / "benchmark.json", out_dir / "README.md"]

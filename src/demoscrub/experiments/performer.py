@@ -24,6 +24,14 @@ STATE_KEYPOINTS: tuple[str, ...] = (
     "LShoulder", "RShoulder", "LElbow", "RElbow", "LWrist", "RWrist"
 )
 STATE_NAMES: tuple[str, ...] = tuple(f"state.{k}_{axis}" for k in STATE_KEYPOINTS for axis in "xy")
+#: Index in STATE_KEYPOINTS of each keypoint's twin on the other side (LShoulder -> RShoulder).
+OTHER_SIDE: tuple[int, ...] = tuple(
+    STATE_KEYPOINTS.index({"L": "R", "R": "L"}[k[0]] + k[1:]) for k in STATE_KEYPOINTS
+)
+#: Keypoints a pose detector may snap onto the other arm's twin: the elbows and wrists.
+SNAP_KEYPOINTS: tuple[int, ...] = tuple(
+    STATE_KEYPOINTS.index(k) for k in ("LElbow", "RElbow", "LWrist", "RWrist")
+)
 _STATE_ROWS = [KEYPOINT_NAMES.index(k) for k in STATE_KEYPOINTS]
 
 # Adult proportions (mm) of joint centres: half the distance between the shoulder joints, shoulder
@@ -164,3 +172,25 @@ def observe(angles: np.ndarray, body: Body, camera: Camera, rng: np.random.Gener
     performer showing ``angles`` ``[n, 8]`` to its camera."""
     pixels = project(arm_keypoints(angles, body)[:, _STATE_ROWS], camera)
     return keypoint_noise(pixels, rng).reshape(len(angles), -1)
+
+
+def swap_sides(states: np.ndarray) -> np.ndarray:
+    """States ``[n, 12]`` with every left keypoint exchanged with its right twin: a pose
+    detector that confused the performer's sides."""
+    states = np.asarray(states)
+    return states.reshape(len(states), -1, 2)[:, list(OTHER_SIDE)].reshape(states.shape)
+
+
+def snap_keypoints(
+    states: np.ndarray, keypoint: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """States ``[n, 12]`` in which keypoint ``keypoint[i]`` (an index into STATE_KEYPOINTS) of row
+    ``i`` is detected on its twin of the other arm, with the detector's noise of that keypoint."""
+    points = np.array(states, dtype=float).reshape(len(states), -1, 2)
+    keypoint = np.asarray(keypoint)
+    rows = np.arange(len(points))
+    sigma = np.array([KEYPOINT_NOISE_PX[k[1:]] for k in STATE_KEYPOINTS])[keypoint]
+    twin = np.asarray(OTHER_SIDE)[keypoint]
+    noise = sigma[:, None] * rng.standard_normal((len(rows), 2))
+    points[rows, keypoint] = points[rows, twin] + noise
+    return points.reshape(len(points), -1)
