@@ -1,18 +1,20 @@
-"""The reproduction's experiment runners: trainings, the refit cache, detection quality, baselines,
-fidelity, and one whole regime on a tiny benchmark."""
+"""The reproduction's experiment runners: trainings, the refit cache, baselines, fidelity, and one
+whole regime on a tiny benchmark."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
-import pandas as pd
 import pytest
 import torch
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.experiments import paper as ex
 from demoscrub.experiments.generator import MISLEADING_SHARES, NaoBenchmark, generate_benchmark
+from demoscrub.experiments.results import RegimeResult
 from demoscrub.handling import algorithm1
-from demoscrub.pipeline import compute_influence
+from demoscrub.pipeline import compute_influence, fit_policy
 
 TINY = ex.Settings(small=True, base_iter=30, refit_iter=5, fidelity_size=5, fidelity_iter=5,
                    residual_folds=3, poses=2, gallery=3)
@@ -45,27 +47,29 @@ def linear_data(n=80, seed=0):
     return DemoSet(states, actions, episodes=np.arange(n) // 4)
 
 
-def test_lbfgs_derivation_reaches_the_least_squares_minimum():
-    data = linear_data()
-    policy = ex.derive(data, "linear", seed=0, max_iter=100)
-    x = np.c_[data.states, np.ones(len(data))]
-    coef, *_ = np.linalg.lstsq(x, data.actions, rcond=None)
-    assert np.allclose(policy.predict(data.states), x @ coef, atol=1e-6)
-    assert policy.info["derivation"]["grad_norm"] < 1e-6
+def parameters(policy) -> torch.Tensor:
+    return torch.cat([p.detach().reshape(-1) for p in policy.module.parameters()])
 
 
 def test_a_strong_proximal_term_keeps_the_parameters_at_the_start():
     data = linear_data()
-    start = ex.derive(data, "linear", seed=0, max_iter=0)
+    start, _ = fit_policy(data.subset(np.arange(40)), "mlp", hidden=(4,), max_iter=20)
     moved = ex.refit(start, data, max_iter=50, proximal=1e6)
-    before = torch.cat([p.reshape(-1) for p in start.module.parameters()])
-    after = torch.cat([p.reshape(-1) for p in moved.module.parameters()])
-    assert torch.allclose(before, after, atol=1e-4)
+    assert torch.allclose(parameters(start), parameters(moved), atol=1e-4)
+    assert not torch.allclose(parameters(start), parameters(ex.refit(start, data, max_iter=50)),
+                              atol=1e-4)
+
+
+def test_refit_stays_within_its_iteration_budget():
+    data = linear_data()
+    base, _ = fit_policy(data, "mlp", hidden=(4,), max_iter=5, polish=False)
+    assert 0 < base.info["derivation"]["iterations"] <= 5
+    assert 0 < ex.refit(base, data, max_iter=7).info["derivation"]["iterations"] <= 7
 
 
 def test_refit_warm_starts_and_leaves_the_base_policy_untouched():
     data = linear_data()
-    base = ex.derive(data, "linear", seed=0, max_iter=100)
+    base, _ = fit_policy(data, "linear")
     weights = [p.detach().clone() for p in base.module.parameters()]
     again = ex.refit(base, data.subset(np.arange(40)), max_iter=100)
     assert all(torch.equal(w, p) for w, p in zip(weights, base.module.parameters(), strict=True))
@@ -74,25 +78,13 @@ def test_refit_warm_starts_and_leaves_the_base_policy_untouched():
 
 def test_refit_cache_trains_each_removal_set_once():
     data = linear_data()
-    base = ex.derive(data, "linear", seed=0, max_iter=50)
+    base, _ = fit_policy(data, "linear")
     cache = ex.RefitCache(base, data, max_iter=20)
     assert cache.policy(np.array([], dtype=int)) is base
     first = cache.policy(np.array([3, 1, 2]))
     assert cache.policy(np.array([2, 3, 1])) is first
     cache.policy(np.array([4]))
     assert cache.trainings == 2
-
-
-def test_detection_quality_of_a_perfect_score_and_a_half_right_removal():
-    misleading = np.array([1, 1, 0, 0, 0, 0], dtype=bool)
-    quality = ex.detection_quality(np.array([5.0, 4, 1, 0, 0, 0]), misleading, np.array([0, 2]))
-    assert quality["auroc"] == 1.0 and quality["average_precision"] == 1.0
-    assert quality["precision"] == 0.5 and quality["recall"] == 0.5
-
-
-def test_detection_quality_is_undefined_without_misleading_demonstrations():
-    quality = ex.detection_quality(np.arange(4.0), np.zeros(4, dtype=bool), np.array([1]))
-    assert quality["auroc"] is None and quality["recall"] is None
 
 
 def test_gap_recovered():
@@ -136,15 +128,15 @@ def test_fidelity_sample_spans_the_extremes():
 def test_proximal_leave_one_out_matches_the_damped_influence(small_sets):
     train, reference, _ = small_sets
     train = train.subset(np.arange(120))
-    policy = ex.derive(train, "linear", seed=0, max_iter=200)
+    policy, _ = fit_policy(train, "linear")
     result = compute_influence(policy, train, reference, damping=1e-3)
     fidelity = ex.influence_fidelity(policy, train, reference, result.influence, 1e-3, size=6,
                                      max_iter=100, seed=0)
-    assert fidelity["pearson_proximal"] > 0.99
-    assert fidelity["sign_agreement_proximal"] == 1.0
+    assert fidelity.proximal.pearson > 0.99
+    assert fidelity.proximal.sign_agreement == 1.0
     # First order in the removal: within a fifth for the outliers, whose removal moves theta most.
-    scale = np.abs(fidelity["predicted"]).max()
-    assert np.allclose(fidelity["actual_proximal"], fidelity["predicted"], rtol=0.2,
+    scale = np.abs(fidelity.predicted).max()
+    assert np.allclose(fidelity.proximal.actual, fidelity.predicted, rtol=0.2,
                        atol=0.01 * scale)
 
 
@@ -158,41 +150,48 @@ def test_angle_error_correlation():
 
 def test_alpha_sweep_trains_once_per_distinct_removal(small_sets):
     train, reference, bad = small_sets
-    policy = ex.derive(train, "linear", seed=0, max_iter=100)
+    policy, _ = fit_policy(train, "linear")
     influence = compute_influence(policy, train, reference).influence
     cache = ex.RefitCache(policy, train, max_iter=10)
     misleading = np.isin(np.arange(len(train)), bad)
     table = ex.alpha_sweep(influence, cache, reference, misleading)
-    assert list(table["alpha"]) == list(ex.ALPHAS)
-    assert (np.diff(table["n_removed"]) <= 0).all()
+    assert [row.alpha for row in table] == list(ex.ALPHAS)
+    assert (np.diff([row.n_removed for row in table]) <= 0).all()
     distinct = {len(algorithm1(influence, a).removed) for a in ex.ALPHAS} - {0}
     assert cache.trainings == len(distinct)
 
 
 def test_run_regime_reports_every_experiment(tiny_results):
     result = tiny_results
-    assert list(result["sets"]) == ["00", "02", "04", "08", "16", "32"]
-    assert list(result["table_iii"]["alpha"]) == list(ex.ALPHAS)
-    assert isinstance(result["baselines"], pd.DataFrame)
-    assert len(result["baselines"]) == 4 * len(result["sets"])
-    for tag, s in result["sets"].items():
-        influence = result["arrays"]["influence"][tag]
-        assert len(influence) == s["n_train"] == 160
-        assert s["after"]["n_removed"] == len(algorithm1(influence, ex.PAPER_ALPHA).removed)
-        assert s["oracle"]["n_removed"] == s["n_misleading"]
-        assert 0.0 <= s["covariate_shift"]["auc"] <= 1.0
-        assert len(result["arrays"]["test_errors"][tag]["after"]) == 64
-    clean = result["sets"]["00"]
-    assert clean["oracle"] == clean["before"]
-    assert result["alpha_selection"]["alpha"] in ex.ALPHAS
-    assert len(result["fidelity"]["rows"]) == TINY.fidelity_size
-    assert result["imitation"]["keypoints"].shape == (TINY.poses, 6, 2)
-    assert len(result["gallery"]["rows"]) == TINY.gallery
+    assert list(result.sets) == ["00", "02", "04", "08", "16", "32"]
+    assert [row.alpha for row in result.table_iii] == list(ex.ALPHAS)
+    assert list(result.baselines) == list(result.sets)
+    for tag, s in result.sets.items():
+        influence = result.arrays.influence[tag]
+        assert len(influence) == s.n_train == 160
+        assert s.after.n_removed == len(algorithm1(influence, ex.PAPER_ALPHA).removed)
+        assert s.oracle.n_removed == s.n_misleading
+        assert 0.0 <= s.covariate_shift.auc <= 1.0
+        assert len(result.arrays.test_errors[tag].after) == 64
+        assert len(result.baselines[tag]) == 4
+        assert all(b.outcome.n_removed == b.detection.n_removed for b in result.baselines[tag])
+    clean = result.sets["00"]
+    assert clean.oracle == clean.before
+    assert result.alpha_selection.alpha in ex.ALPHAS
+    assert len(result.fidelity.rows) == TINY.fidelity_size
+    assert result.imitation.keypoints.shape == (TINY.poses, 6, 2)
+    assert len(result.gallery.rows) == TINY.gallery
 
 
 def test_run_regime_is_deterministic(tiny_results):
     again = ex.run_regime(tiny_benchmark(), policy="linear", settings=TINY, seed=0)
-    for tag in again["sets"]:
-        assert np.array_equal(again["arrays"]["influence"][tag],
-                              tiny_results["arrays"]["influence"][tag])
-    pd.testing.assert_frame_equal(again["table_iii"], tiny_results["table_iii"])
+    for tag in again.sets:
+        assert np.array_equal(again.arrays.influence[tag], tiny_results.arrays.influence[tag])
+    assert again.table_iii == tiny_results.table_iii
+
+
+def test_regime_results_travel_between_processes(tiny_results):
+    # The worker processes of experiments.reproduce return them pickled.
+    again = pickle.loads(pickle.dumps(tiny_results))
+    assert isinstance(again, RegimeResult)
+    assert again.sets == tiny_results.sets and again.table_iii == tiny_results.table_iii

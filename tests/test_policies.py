@@ -11,6 +11,7 @@ from conftest import make_sets
 
 from demoscrub.errors import DemoscrubError
 from demoscrub.pipeline import fit_policy
+from demoscrub.policies.derivation import derive_policy
 from demoscrub.policies.io import TrainedPolicy, load_policy, save_policy
 from demoscrub.policies.limiting_filter import (
     LimitingFilter,
@@ -64,6 +65,46 @@ def test_the_newton_polish_only_ever_lowers_the_gradient_norm():
     assert plain_report.iterations < report.iterations
     assert report.grad_norm < 0.75 * plain_report.grad_norm
     assert report.train_loss <= plain_report.train_loss
+
+
+def test_lbfgs_runs_exactly_the_iterations_it_is_given():
+    # Not rounded up to the optimiser's 50-iteration calls: refits warm started for a few
+    # iterations depend on it.
+    train, _, _ = make_sets(n_train=150, seed=8)
+    for max_iter in (7, 60):
+        _, report = fit_policy(train, "mlp", hidden=(8,), max_iter=max_iter, polish=False)
+        assert report.iterations == max_iter
+
+
+def test_proximal_term_pulls_the_minimum_towards_the_start_as_the_closed_form_says():
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(60, 3))
+    actions = states @ rng.normal(size=(3, 2)) + 0.3 * rng.normal(size=(60, 2))
+    l2, proximal = 1e-2, 0.5
+    module = torch.nn.Linear(3, 2, dtype=torch.float64)  # no standardisation: plain L-BFGS
+    start = np.c_[module.weight.detach().numpy(), module.bias.detach().numpy()]
+    report = derive_policy(module, states, actions, l2=l2, proximal=proximal)
+    # Zero gradient of mean_nj (x_n w_j - a_nj)^2 + l2/2 |w|^2 + proximal/2 |w - w_start|^2.
+    x = np.c_[states, np.ones(len(states))]
+    c = 2 / actions.size
+    expected = np.linalg.solve(c * x.T @ x + (l2 + proximal) * np.eye(4),
+                               c * x.T @ actions + proximal * start.T).T
+    found = np.c_[module.weight.detach().numpy(), module.bias.detach().numpy()]
+    np.testing.assert_allclose(found, expected, atol=1e-8)
+    assert report.converged and report.l2 == l2
+
+
+def test_linear_policy_solves_the_proximal_objective_in_closed_form():
+    train, _, _ = make_sets(n_train=100, d=3, k=2, bad_frac=0.0)
+    policy = make_policy("linear", 3, 2, seed=0)
+    start = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
+    report = derive_policy(policy, train.states, train.actions, l2=1e-3, proximal=0.5)
+    # The reported gradient is that of the whole objective, the proximal term included.
+    assert report.iterations == 1 and report.grad_norm < 1e-10
+    pinned = make_policy("linear", 3, 2, seed=0)
+    derive_policy(pinned, train.states, train.actions, proximal=1e8)
+    after = torch.cat([p.detach().reshape(-1) for p in pinned.parameters()])
+    torch.testing.assert_close(after, start, atol=1e-6, rtol=0)
 
 
 def test_inputs_are_standardised_inside_so_pixel_scale_does_not_matter():

@@ -11,7 +11,9 @@ import pytest
 
 from demoscrub.experiments import paper as ex
 from demoscrub.experiments.generator import MISLEADING_SHARES, NaoBenchmark, generate_benchmark
+from demoscrub.metrics import DetectionQuality
 from demoscrub.report import pages
+from demoscrub.serial import jsonable
 
 TINY = ex.Settings(small=True, base_iter=20, refit_iter=3, fidelity_size=5, fidelity_iter=3,
                    residual_folds=3, poses=2, gallery=2)
@@ -59,36 +61,40 @@ def test_markdown_table():
     assert pages.markdown_table(frame) == "| a | b |\n|---|---|\n| 1 | x |\n| 2 | y |"
 
 
-def test_jsonable_turns_arrays_frames_and_nan_into_json():
+def test_jsonable_turns_arrays_frames_dataclasses_and_nan_into_json():
     value = {1: np.array([1.0, np.nan]), "f": pd.DataFrame({"x": [np.int64(2)]}),
-             "b": np.bool_(True), "t": (np.float32(0.5), None)}
-    assert pages.jsonable(value) == {"1": [1.0, None], "f": [{"x": 2}], "b": True,
-                                     "t": [0.5, None]}
-    json.dumps(pages.jsonable(value))
+             "b": np.bool_(True), "t": (np.float32(0.5), None),
+             "d": DetectionQuality(np.float64(0.123456789), None, 0.5, 1.0, 2, np.int64(1))}
+    assert jsonable(value) == {"1": [1.0, None], "f": [{"x": 2}], "b": True, "t": [0.5, None],
+                               "d": {"auroc": 0.1234568, "average_precision": None,
+                                     "precision": 0.5, "recall": 1.0, "n_removed": 2,
+                                     "n_misleading_removed": 1}}
+    json.dumps(jsonable(value))
+    assert jsonable(1 / 3, digits=None) == 1 / 3
 
 
 def test_headline_has_each_set_of_each_regime(results):
     table = pages.headline(results)
     assert len(table) == 12
     iid8 = table[(table["regime"] == "iid") & (table["set"] == "Z_tr,8%")].iloc[0]
-    s = results["iid"]["sets"]["08"]
-    assert iid8["PCR before"] == pages.fmt(s["before"]["pcr"], 1)
-    assert iid8["PCR oracle"] == pages.fmt(s["oracle"]["pcr"], 1)
-    assert iid8["AUROC"] == pages.fmt(s["detection"]["auroc"], 3)
+    s = results["iid"].sets["08"]
+    assert iid8["PCR before"] == pages.fmt(s.before.pcr, 1)
+    assert iid8["PCR oracle"] == pages.fmt(s.oracle.pcr, 1)
+    assert iid8["AUROC"] == pages.fmt(s.detection.auroc, 3)
     text = pages.headline_text(results)
     assert text.count("chosen alpha") == 2
 
 
 def test_headline_json_carries_the_unformatted_numbers(results):
     headline = pages.headline_json(results)
-    assert headline["sessions"]["sets"]["32"]["pcr_after"] == \
-        results["sessions"]["sets"]["32"]["after"]["pcr"]
-    assert headline["iid"]["chosen_alpha"] == results["iid"]["alpha_selection"]["alpha"]
+    sessions32 = results["sessions"].sets["32"]
+    assert headline["sessions"]["sets"]["32"]["pcr_after"] == sessions32.after.pcr
+    assert headline["iid"]["chosen_alpha"] == results["iid"].alpha_selection.alpha
 
 
 def test_comparison_counts_the_sets_where_pcr_rises(results):
-    sets = results["iid"]["sets"]
-    rises = sum(s["after"]["pcr"] > s["before"]["pcr"] for s in sets.values())
+    sets = results["iid"].sets
+    rises = sum(s.after.pcr > s.before.pcr for s in sets.values())
     sentence = pages.comparison_sentences({"iid": results["iid"]})[0]
     assert f"PCR rises after improvement on {rises} of 6" in sentence
 
@@ -124,8 +130,10 @@ def test_report_files_hold_every_figure_and_number(written, results):
     assert html.count('src="data:image/png;base64,') == len(images)
     assert "figures/" not in html
     saved = json.loads((out / "results.json").read_text())
-    assert saved["headline"] == pages.jsonable(pages.headline_json(results))
+    assert saved["headline"] == jsonable(pages.headline_json(results))
     assert len(saved["regimes"]["iid"]["arrays"]["influence"]["08"]) == 96
+    assert saved["regimes"]["iid"]["sets"]["08"]["after"]["n_removed"] == \
+        results["iid"].sets["08"].after.n_removed
     for section in ("Table III", "Fig. 3", "Fig. 5", "Table IV", "Fig. 8", "Gallery",
                     "Detection quality", "Baselines", "Influence fidelity", "alpha without"):
         assert section in markdown

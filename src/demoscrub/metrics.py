@@ -1,9 +1,12 @@
-"""Metrics of the paper: PCR, MSE, per-demonstration error, and the covariate-shift check."""
+"""Metrics of the paper: PCR, MSE, per-demonstration error, the covariate-shift check, and how
+well a score and a removal find the misleading demonstrations."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from sklearn.metrics import roc_auc_score
+from sklearn.metrics import average_precision_score, roc_auc_score
 from sklearn.model_selection import train_test_split
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
@@ -25,8 +28,8 @@ def pcr(
     return float(100.0 * np.mean(euclidean_errors(predicted, actual) <= threshold))
 
 
-def mse(predicted: np.ndarray, actual: np.ndarray) -> float:
-    """Mean squared error over demonstrations and action dimensions."""
+def action_mse(predicted: np.ndarray, actual: np.ndarray) -> float:
+    """Mean squared error over demonstrations and action dimensions (the paper's MSE)."""
     return float(np.mean((np.asarray(predicted) - np.asarray(actual)) ** 2))
 
 
@@ -45,3 +48,44 @@ def covariate_shift_auc(train_states: np.ndarray, test_states: np.ndarray, seed:
     model = make_pipeline(StandardScaler(), SVC(kernel="rbf", random_state=seed))
     model.fit(x_fit, y_fit)
     return float(roc_auc_score(y_eval, model.decision_function(x_eval)))
+
+
+@dataclass(frozen=True)
+class DetectionQuality:
+    """How well a suspicion score and a removal find the misleading demonstrations.
+
+    ``auroc`` and ``average_precision`` rank by the score (None without a score, or when the
+    demonstrations are all misleading or all normal); ``precision`` is the misleading share of the
+    removed (None when nothing was removed) and ``recall`` the removed share of the misleading.
+    Without misleading demonstrations all four are None: there is nothing to find.
+    """
+
+    auroc: float | None
+    average_precision: float | None
+    precision: float | None
+    recall: float | None
+    n_removed: int
+    n_misleading_removed: int
+
+
+def detection_quality(
+    suspicion: np.ndarray | None, misleading: np.ndarray, removed: np.ndarray | None = None
+) -> DetectionQuality:
+    """Detection quality of ``suspicion`` (higher = more likely misleading: -influence for the
+    paper's detector) and of the removal ``removed`` (indices; none when omitted) against the
+    ``misleading`` mask."""
+    misleading = np.asarray(misleading, dtype=bool)
+    removed = np.asarray([] if removed is None else removed, dtype=np.int64)
+    hit = int(misleading[removed].sum())
+    if not misleading.any():
+        return DetectionQuality(None, None, None, None, len(removed), hit)
+    ranked = suspicion is not None and not misleading.all()
+    return DetectionQuality(
+        auroc=float(roc_auc_score(misleading, suspicion)) if ranked else None,
+        average_precision=float(average_precision_score(misleading, suspicion))
+        if ranked else None,
+        precision=hit / len(removed) if len(removed) else None,
+        recall=hit / int(misleading.sum()),
+        n_removed=len(removed),
+        n_misleading_removed=hit,
+    )

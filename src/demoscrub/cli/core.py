@@ -18,9 +18,10 @@ from demoscrub.errors import DemoscrubError
 from demoscrub.influence import distributed
 from demoscrub.influence.curvature import CURVATURES
 from demoscrub.influence.scores import ALL_SOLVERS
-from demoscrub.metrics import DEFAULT_PCR_THRESHOLD, euclidean_errors, mse, pcr
+from demoscrub.metrics import DEFAULT_PCR_THRESHOLD, action_mse, euclidean_errors, pcr
 from demoscrub.policies.io import TrainedPolicy, load_policy, save_policy
 from demoscrub.policies.limiting_filter import read_limiting_filter
+from demoscrub.serial import jsonable
 
 
 def columns_options(f):
@@ -169,18 +170,10 @@ def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
 
 def _emit(summary: dict, as_json: bool, lines: list[str]) -> None:
     if as_json:
-        click.echo(json.dumps(summary, indent=2, default=_jsonable))
+        click.echo(json.dumps(jsonable(summary, digits=None), indent=2))
     else:
         for line in lines:
             click.echo(line)
-
-
-def _jsonable(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return str(value)
 
 
 def _write_frame(frame: pd.DataFrame, path) -> None:
@@ -738,7 +731,7 @@ def evaluate(
             f"{test_path}: the policy's predictions are not finite; its values are too large "
             "for the policy"
         )
-    score, error = pcr(predicted, test.actions, pcr_threshold), mse(predicted, test.actions)
+    score, error = pcr(predicted, test.actions, pcr_threshold), action_mse(predicted, test.actions)
     with all_or_nothing() as staging:
         if errors_path:
             frame = {"row": np.arange(len(test))}

@@ -20,7 +20,6 @@ import time
 import numpy as np
 import pandas as pd
 from scipy.stats import pearsonr, spearmanr
-from sklearn.metrics import average_precision_score, roc_auc_score
 from torch import nn
 
 from demoscrub.data.demoset import DemoSet
@@ -28,7 +27,7 @@ from demoscrub.detectors.registry import DETECTORS, detect
 from demoscrub.detectors.residual import demonstration_losses
 from demoscrub.experiments.generator import NaoBenchmark, generate_benchmark
 from demoscrub.handling import algorithm1
-from demoscrub.metrics import pcr
+from demoscrub.metrics import detection_quality, pcr
 from demoscrub.pipeline import compute_influence, fit_policy
 from demoscrub.policies.derivation import derive_policy
 from demoscrub.policies.io import TrainedPolicy
@@ -50,19 +49,6 @@ def training_set(bench: NaoBenchmark, share: float) -> tuple[DemoSet, np.ndarray
         raise ValueError(f"no training set with {share} misleading; expected 0 or one of "
                          f"{sorted(bench.corrupted)}")
     return bench.corrupted[share], bench.labels[share]["misleading"].to_numpy() == 1
-
-
-def detection_quality(scores: np.ndarray, misleading: np.ndarray) -> dict:
-    """AUROC and average precision of ``-scores`` for telling misleading (1) from normal (0);
-    NaN when only one class is present."""
-    misleading = np.asarray(misleading).astype(int)
-    suspicion = -np.asarray(scores, dtype=np.float64)
-    if misleading.min(initial=0) == misleading.max(initial=0):
-        return {"auroc": float("nan"), "average_precision": float("nan")}
-    return {
-        "auroc": float(roc_auc_score(misleading, suspicion)),
-        "average_precision": float(average_precision_score(misleading, suspicion)),
-    }
 
 
 def pcr_on(policy: TrainedPolicy, demos: DemoSet) -> float:
@@ -113,10 +99,12 @@ def share_rows(
         after = base
         if len(handling.removed):
             after, _ = fit_policy(train.subset(handling.kept), policy, seed=seed)
+        quality = detection_quality(-result.score, misleading)
         rows.append({
             "detector": name,
             **common,
-            **detection_quality(result.score, misleading),
+            "auroc": quality.auroc,
+            "average_precision": quality.average_precision,
             "r": handling.r_before,
             "n_removed": len(handling.removed),
             "misleading_removed": int(misleading[handling.removed].sum()),
@@ -197,9 +185,10 @@ def synthetic_table(
         for name in detectors:
             scores = detect(name, base, train, reference, seed=seed, quiet=True).score
             worst = np.argsort(scores, kind="stable")[: len(bad)]
+            quality = detection_quality(-scores, misleading)
             rows.append({
                 "detector": name, "n_train": n, "share": share,
-                **detection_quality(scores, misleading),
+                "auroc": quality.auroc, "average_precision": quality.average_precision,
                 "precision_at_n_misleading": float(misleading[worst].mean()),
             })
     return pd.DataFrame(rows)
@@ -281,7 +270,7 @@ def influence_explanation(
     return {
         "regime": regime,
         "share": share,
-        "auroc_paper": detection_quality(influence, misleading)["auroc"],
+        "auroc_paper": detection_quality(-influence, misleading).auroc,
         "loo": pd.DataFrame({
             "row": sample,
             "misleading": misleading[sample].astype(int),
@@ -291,8 +280,8 @@ def influence_explanation(
         "pearson": float(pearsonr(predicted, actual)[0]),
         "spearman": float(spearmanr(predicted, actual)[0]),
         "sign_agreement": float(np.mean(np.sign(predicted) == np.sign(actual))),
-        "auroc_sample_influence": detection_quality(predicted, misleading[sample])["auroc"],
-        "auroc_sample_actual": detection_quality(actual, misleading[sample])["auroc"],
+        "auroc_sample_influence": detection_quality(-predicted, misleading[sample]).auroc,
+        "auroc_sample_actual": detection_quality(-actual, misleading[sample]).auroc,
         "actual_mean_misleading": float(actual[misleading[sample]].mean()),
         "actual_mean_normal": float(actual[~misleading[sample]].mean()),
         "group_actual": float(group),

@@ -1,25 +1,27 @@
 """The paper's experiments on the generated Nao benchmark, as pure runners.
 
-Every function takes demonstration sets, policies and influences and returns plain dicts, arrays
-or DataFrames; the files, figures and pages are :mod:`demoscrub.report`'s job.
+Every function takes demonstration sets, policies and influences and returns arrays or the
+records of :mod:`demoscrub.experiments.results`; the files, figures and pages are
+:mod:`demoscrub.report`'s job.
 
 A regime needs some fifty trainings (six training sets, each before, after and with the misleading
 demonstrations removed by hand, the alpha sweep, four baselines, the alpha selection, the
 leave-one-out sample). What keeps them to a few minutes on two CPU cores:
 
 - The base policies (one per training set: the policies whose influence is computed and whose
-  test scores are "before") are derived from the seeded initial weights by full-batch L-BFGS,
-  capped at :attr:`Settings.base_iter` iterations. The derivation's Newton polish is left out: it
-  costs more than the L-BFGS iterations on 7200 demonstrations and barely lowers the gradient of
-  this network.
+  test scores are "before") are derived (:func:`~demoscrub.policies.fit.fit_policy`) from the
+  seeded initial weights by full-batch L-BFGS, capped at :attr:`Settings.base_iter` iterations.
+  The derivation's Newton polish is left out: it costs more than the L-BFGS iterations on 7200
+  demonstrations and barely lowers the gradient of this network.
 - Every other training is evaluation-only: it starts from the base policy of the same training set
   (the corrupted set's theta_hat) and runs :attr:`Settings.refit_iter` L-BFGS iterations on the
-  kept demonstrations. Removing a few percent of the demonstrations moves the minimum a short way,
-  and a warm start that has not quite arrived errs towards the corrupted policy, so the measured
-  improvement is if anything too small; the oracle is trained the same way, so after and oracle
-  compare like with like. (Measured on the iid Z_tr,8% and Z_tr,32%: the oracle warm started
-  for 50 iterations reaches a test PCR of 82.8 and 81.9 %, derived from scratch for 400
-  iterations 82.9 and 83.0 %.)
+  kept demonstrations (:func:`~demoscrub.policies.derivation.derive_policy`, standardisation
+  kept; the linear policy is solved in closed form instead). Removing a few percent of the
+  demonstrations moves the minimum a short way, and a warm start that has not quite arrived errs
+  towards the corrupted policy, so the measured improvement is if anything too small; the oracle
+  is trained the same way, so after and oracle compare like with like. (Measured on the iid
+  Z_tr,8% and Z_tr,32%: the oracle warm started for 50 iterations reaches a test PCR of 82.8 and
+  81.9 %, derived from scratch for 400 iterations 82.9 and 83.0 %.)
 - A removal set is trained once (:class:`RefitCache`): the alpha sweep gives the same removal set
   for many alphas, alpha 0 is remove-all-negative, and the alpha selection meets sets the sweep
   already trained.
@@ -31,13 +33,11 @@ import contextlib
 import copy
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
-import pandas as pd
 import torch
 from scipy.stats import pearsonr, spearmanr
-from sklearn.metrics import average_precision_score, roc_auc_score
 from sklearn.model_selection import GroupKFold
 from sklearn.neighbors import KNeighborsRegressor
 
@@ -50,14 +50,38 @@ from demoscrub.experiments.alpha_selection import (
     split_reference,
 )
 from demoscrub.experiments.generator import MISLEADING_SHARES, NaoBenchmark, share_tag
-from demoscrub.handling import algorithm1, negative_proportion, remove_all_negative
-from demoscrub.influence.loss import mse as per_demo_mse
-from demoscrub.metrics import COVARIATE_SHIFT_AUC, covariate_shift_auc, euclidean_errors, mse, pcr
-from demoscrub.pipeline import compute_influence, default_l2
+from demoscrub.experiments.results import (
+    AlphaChoice,
+    Arrays,
+    Baseline,
+    CovariateShift,
+    Fidelity,
+    Gallery,
+    Imitation,
+    ImprovedOutcome,
+    Outcome,
+    RegimeResult,
+    Retraining,
+    SetResult,
+    Settings,
+    Sizes,
+    StageErrors,
+    SweepRow,
+)
+from demoscrub.handling import Handling, algorithm1, negative_proportion, remove_all_negative
+from demoscrub.metrics import (
+    COVARIATE_SHIFT_AUC,
+    action_mse,
+    covariate_shift_auc,
+    detection_quality,
+    euclidean_errors,
+    pcr,
+)
+from demoscrub.pipeline import compute_influence
+from demoscrub.policies.derivation import DerivationReport, derive_policy
+from demoscrub.policies.fit import fit_policy, policy_l2
 from demoscrub.policies.io import TrainedPolicy
-from demoscrub.policies.limiting_filter import nao_paper_filter
-from demoscrub.policies.models import make_policy
-from demoscrub.policies.nao_imitation import NaoImitationPolicy, check_layout, normalise_keypoints
+from demoscrub.policies.nao_imitation import NaoImitationPolicy, normalise_keypoints
 from demoscrub.progress import Bar
 
 #: The paper's alpha grid (Table III) and the alpha it uses.
@@ -66,8 +90,6 @@ PAPER_ALPHA = 0.10
 #: The Table III set and the set of the imitation pictures (the most misled policy).
 SWEEP_SHARE = 0.08
 POSES_SHARE = 0.32
-#: L-BFGS stops earlier only at this gradient norm; in practice the iteration cap ends it.
-GRAD_TOL = 1e-9
 
 Progress = Callable[[str, int], contextlib.AbstractContextManager[Bar]]
 
@@ -78,39 +100,6 @@ def no_progress(description: str, total: int) -> Iterator[Bar]:
     yield Bar(None, None)
 
 
-@dataclass(frozen=True)
-class Settings:
-    """Sizes and training budgets of one run (see the module docstring for why they are capped).
-
-    Attributes
-    ----------
-    small
-        The benchmark's small sets (720 / 240 / 240) instead of the paper's sizes.
-    base_iter, refit_iter
-        L-BFGS iterations of a base policy (from scratch) and of an evaluation-only training
-        (warm started).
-    fidelity_size, fidelity_iter
-        Leave-one-out retrainings of the fidelity check, and their iterations.
-    residual_folds, residual_neighbours
-        The cross-validated k-NN residual baseline.
-    poses, gallery
-        Test poses of Fig. 8 and demonstrations in the gallery of the most negative.
-    """
-
-    small: bool = False
-    base_iter: int = 300
-    refit_iter: int = 40
-    fidelity_size: int = 8
-    fidelity_iter: int = 30
-    residual_folds: int = 5
-    residual_neighbours: int = 10
-    poses: int = 4
-    gallery: int = 8
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
 FULL = Settings()
 QUICK = Settings(small=True, base_iter=100, refit_iter=25, fidelity_size=5, fidelity_iter=20)
 
@@ -119,87 +108,18 @@ QUICK = Settings(small=True, base_iter=100, refit_iter=25, fidelity_size=5, fide
 # Trainings
 
 
-def train_in_place(
-    module: torch.nn.Module,
-    states: np.ndarray,
-    actions: np.ndarray,
-    *,
-    l2: float,
-    max_iter: int,
-    proximal: float = 0.0,
-) -> dict:
-    """Full-batch L-BFGS (strong Wolfe) on mean MSE + (l2/2)|theta|^2 from the module's weights.
-
-    ``proximal`` adds (proximal/2)|theta - theta_start|^2, the damping term of the influence solve
-    turned into an objective: a leave-one-out refit with it is what the damped influence predicts.
-    Returns iterations, the final training loss and gradient norm, and seconds.
-    """
-    start = time.perf_counter()
-    s = torch.as_tensor(states, dtype=torch.float64)
-    a = torch.as_tensor(actions, dtype=torch.float64)
-    params = [p for p in module.parameters() if p.requires_grad]
-    anchor = [p.detach().clone() for p in params]
-    optimizer = torch.optim.LBFGS(
-        params,
-        lr=1.0,
-        max_iter=max_iter,
-        history_size=50,
-        tolerance_grad=GRAD_TOL,
-        tolerance_change=0.0,
-        line_search_fn="strong_wolfe",
-    )
-
-    def objective() -> torch.Tensor:
-        optimizer.zero_grad()
-        value = per_demo_mse(module(s), a).mean()
-        value = value + 0.5 * l2 * sum(p.pow(2).sum() for p in params)
-        if proximal:
-            value = value + 0.5 * proximal * sum(
-                (p - p0).pow(2).sum() for p, p0 in zip(params, anchor, strict=True)
-            )
-        value.backward()
-        return value
-
-    if max_iter > 0:
-        optimizer.step(objective)
-    final = objective()
-    grad_norm = torch.cat([p.grad.reshape(-1) for p in params]).norm()
-    return {
-        "iterations": int(optimizer.state[params[0]].get("n_iter", 0)) if max_iter > 0 else 0,
-        "train_loss": float(final.detach()),
-        "grad_norm": float(grad_norm),
-        "seconds": time.perf_counter() - start,
-        "l2": l2,
-    }
-
-
-def derive(train: DemoSet, policy: str, *, seed: int, max_iter: int) -> TrainedPolicy:
-    """The base policy of ``train``: seeded initial weights, standardisation fitted, capped L-BFGS.
-
-    The same model, ridge penalty and limiting filter as :func:`demoscrub.pipeline.fit_policy`.
-    """
-    filter_ = None
-    if policy == NaoImitationPolicy.name:
-        check_layout(train.state_names, train.action_names, train.source)
-        filter_ = nao_paper_filter().aligned(train.action_names)
-    module = make_policy(policy, train.state_dim, train.action_dim, seed=seed)
-    module.fit_normalisation(torch.as_tensor(train.states), torch.as_tensor(train.actions))
-    l2 = default_l2(policy)
-    report = train_in_place(module, train.states, train.actions, l2=l2, max_iter=max_iter)
-    info = {"derivation": report, "seed": seed, "n_train": len(train)}
-    return TrainedPolicy(module, list(train.state_names), list(train.action_names), filter_, info)
-
-
 def refit(
     policy: TrainedPolicy, train: DemoSet, max_iter: int, proximal: float = 0.0
 ) -> TrainedPolicy:
-    """A copy of ``policy`` trained further on ``train`` (warm start; standardisation kept)."""
+    """A copy of ``policy`` trained further on ``train`` (warm start; standardisation kept), with
+    the proximal term of :func:`~demoscrub.policies.derivation.derive_policy`."""
     module = copy.deepcopy(policy.module)
-    l2 = policy.info["derivation"]["l2"]
-    report = train_in_place(
-        module, train.states, train.actions, l2=l2, max_iter=max_iter, proximal=proximal
+    report = derive_policy(
+        module, train.states, train.actions, l2=policy_l2(policy), max_iter=max_iter,
+        fit_normalisation=False, polish=False, proximal=proximal,
     )
-    info = {**policy.info, "derivation": report, "n_train": len(train), "warm_start": True}
+    info = {**policy.info, "derivation": report.to_dict(), "n_train": len(train),
+            "warm_start": True}
     return TrainedPolicy(module, policy.state_names, policy.action_names,
                          policy.limiting_filter, info)
 
@@ -231,19 +151,30 @@ class RefitCache:
         return self._policies[key]
 
 
-def evaluate(policy: TrainedPolicy, test: DemoSet) -> dict:
-    """The paper's metrics on the test set: PCR (%), MSE and each test demonstration's error."""
+@dataclass(frozen=True)
+class Evaluation:
+    """The paper's metrics of a policy on the test set: PCR (%), MSE and each test
+    demonstration's Euclidean error."""
+
+    pcr: float
+    mse: float
+    errors: np.ndarray
+
+    def outcome(self, n_removed: int) -> Outcome:
+        """The scalars, with how many demonstrations the policy was trained without."""
+        return Outcome(self.pcr, self.mse, n_removed)
+
+
+def evaluate(policy: TrainedPolicy, test: DemoSet) -> Evaluation:
+    """The policy's metrics on the test set ``test`` (its limiting filter applied)."""
     predicted = policy.predict(test.states)
-    return {
-        "pcr": pcr(predicted, test.actions),
-        "mse": mse(predicted, test.actions),
-        "errors": euclidean_errors(predicted, test.actions),
-    }
+    return Evaluation(pcr(predicted, test.actions), action_mse(predicted, test.actions),
+                      euclidean_errors(predicted, test.actions))
 
 
 def mean_loss(policy: TrainedPolicy, demos: DemoSet) -> float:
     """Mean per-demonstration loss of the unfiltered policy (eq. 3 on ``demos``)."""
-    return mse(policy.predict(demos.states, filtered=False), demos.actions)
+    return action_mse(policy.predict(demos.states, filtered=False), demos.actions)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -275,11 +206,6 @@ def training_sets(bench: NaoBenchmark) -> dict[str, TrainingSet]:
     return sets
 
 
-def summary(evaluation: dict, removed: np.ndarray) -> dict:
-    """The scalar part of an evaluation, with how many demonstrations were removed."""
-    return {"pcr": evaluation["pcr"], "mse": evaluation["mse"], "n_removed": int(len(removed))}
-
-
 def gap_recovered(before: float, after: float, oracle: float, least_gap: float) -> float | None:
     """Share of the oracle's advantage over ``before`` that ``after`` recovers (None when the gap
     is smaller than ``least_gap``: nothing to recover)."""
@@ -289,52 +215,25 @@ def gap_recovered(before: float, after: float, oracle: float, least_gap: float) 
     return float((after - before) / gap)
 
 
-def detection_quality(
-    suspicion: np.ndarray | None, misleading: np.ndarray, removed: np.ndarray
-) -> dict:
-    """How well a score and a removal find the misleading demonstrations.
-
-    AUROC and average precision of ``suspicion`` (higher = more likely misleading; -influence for
-    the paper's detector; None for a removal without a score) and the precision (misleading share
-    of the removed) and recall (removed share of the misleading) of the removal. None where a set
-    has no misleading demonstrations or a removal nothing.
-    """
-    misleading = np.asarray(misleading, dtype=bool)
-    hit = int(misleading[np.asarray(removed, dtype=np.int64)].sum())
-    if not misleading.any():
-        return {"auroc": None, "average_precision": None, "precision": None, "recall": None,
-                "n_removed": int(len(removed)), "n_misleading_removed": hit}
-    scored = suspicion is not None
-    return {
-        "auroc": float(roc_auc_score(misleading, suspicion)) if scored else None,
-        "average_precision": float(average_precision_score(misleading, suspicion))
-        if scored else None,
-        "precision": hit / len(removed) if len(removed) else None,
-        "recall": hit / int(misleading.sum()),
-        "n_removed": int(len(removed)),
-        "n_misleading_removed": hit,
-    }
-
-
 def alpha_sweep(
     influence: np.ndarray, cache: RefitCache, test: DemoSet, misleading: np.ndarray,
     alphas: tuple[float, ...] = ALPHAS,
-) -> pd.DataFrame:
+) -> list[SweepRow]:
     """Table III: Algorithm 1 at every alpha, the improved policy's PCR and MSE on the test set."""
     rows = []
     for alpha in alphas:
         handling = algorithm1(influence, alpha)
         evaluation = evaluate(cache.policy(handling.removed), test)
-        rows.append({
-            "alpha": alpha,
-            "r_before": handling.r_before,
-            "r_after": handling.r_after,
-            "n_removed": len(handling.removed),
-            "n_misleading_removed": int(misleading[handling.removed].sum()),
-            "pcr": evaluation["pcr"],
-            "mse": evaluation["mse"],
-        })
-    return pd.DataFrame(rows)
+        rows.append(SweepRow(
+            alpha=alpha,
+            r_before=handling.r_before,
+            r_after=handling.r_after,
+            n_removed=len(handling.removed),
+            n_misleading_removed=int(misleading[handling.removed].sum()),
+            pcr=evaluation.pcr,
+            mse=evaluation.mse,
+        ))
+    return rows
 
 
 def training_losses(policy: TrainedPolicy, train: DemoSet) -> np.ndarray:
@@ -390,7 +289,7 @@ def baseline_removals(
 def baselines(
     influence: np.ndarray, removed: np.ndarray, cache: RefitCache, test: DemoSet,
     misleading: np.ndarray, settings: Settings, seed: int,
-) -> list[dict]:
+) -> list[Baseline]:
     """The comparison strategies on one training set, each retrained and scored like Algorithm 1."""
     base, train = cache.base, cache.train
     residuals = cross_validated_residuals(
@@ -400,28 +299,24 @@ def baselines(
     strategies = baseline_removals(
         influence, len(removed), training_losses(base, train), residuals, seed
     )
-    rows = []
-    for name, (rows_removed, score) in strategies.items():
-        quality = detection_quality(score, misleading, rows_removed)
-        rows.append({"method": name, **summary(evaluate(cache.policy(rows_removed), test),
-                                                rows_removed),
-                     **{k: quality[k] for k in ("auroc", "average_precision", "precision",
-                                                "recall")}})
-    return rows
+    return [
+        Baseline(name, evaluate(cache.policy(rows_removed), test).outcome(len(rows_removed)),
+                 detection_quality(score, misleading, rows_removed))
+        for name, (rows_removed, score) in strategies.items()
+    ]
 
 
-def covariate_shift(train_states: np.ndarray, test_states: np.ndarray, seed: int) -> dict:
+def covariate_shift(
+    train_states: np.ndarray, test_states: np.ndarray, seed: int
+) -> CovariateShift:
     """Table IV's check on shoulder-normalised key joints (and on raw pixels, for comparison)."""
 
     def normalised(states: np.ndarray) -> np.ndarray:
         return normalise_keypoints(torch.as_tensor(states, dtype=torch.float64)).numpy()
 
     auc = covariate_shift_auc(normalised(train_states), normalised(test_states), seed)
-    return {
-        "auc": auc,
-        "auc_pixels": covariate_shift_auc(train_states, test_states, seed),
-        "no_shift": auc < COVARIATE_SHIFT_AUC,
-    }
+    return CovariateShift(auc, covariate_shift_auc(train_states, test_states, seed),
+                          auc < COVARIATE_SHIFT_AUC)
 
 
 def angle_error_correlation(
@@ -450,7 +345,7 @@ def fidelity_sample(influence: np.ndarray, size: int, seed: int) -> np.ndarray:
 def influence_fidelity(
     policy: TrainedPolicy, train: DemoSet, reference: DemoSet, influence: np.ndarray,
     damping: float, *, size: int, max_iter: int, seed: int, bar: Bar | None = None,
-) -> dict:
+) -> Fidelity:
     """Predicted I_n against the actual change of the reference loss when z_n is left out.
 
     Each leave-one-out policy is retrained from theta_hat for ``max_iter`` L-BFGS iterations, and
@@ -473,52 +368,53 @@ def influence_fidelity(
                 bar.advance()
         actual[variant] = np.asarray(changes)
     predicted = np.asarray(influence)[sample]
-    result = {"rows": sample, "predicted": predicted, "damping": damping, "iterations": max_iter}
-    for variant, values in actual.items():
-        result[f"actual_{variant}"] = values
-        result[f"pearson_{variant}"] = float(pearsonr(predicted, values)[0])
-        result[f"spearman_{variant}"] = float(spearmanr(predicted, values)[0])
-        result[f"sign_agreement_{variant}"] = float(np.mean(np.sign(predicted) == np.sign(values)))
-    return result
+
+    def retraining(values: np.ndarray) -> Retraining:
+        return Retraining(values, float(pearsonr(predicted, values)[0]),
+                          float(spearmanr(predicted, values)[0]),
+                          float(np.mean(np.sign(predicted) == np.sign(values))))
+
+    return Fidelity(sample, predicted, damping, max_iter, retraining(actual["plain"]),
+                    retraining(actual["proximal"]))
 
 
 def imitation_examples(
     test: DemoSet, before: TrainedPolicy, after: TrainedPolicy, count: int, seed: int
-) -> dict:
+) -> Imitation:
     """Fig. 8: test poses drawn at random (seeded), with the angles of both policies and the
     teacher's, and each policy's Euclidean error."""
     rows = np.sort(np.random.default_rng(seed).choice(len(test), size=count, replace=False))
     states = test.states[rows]
     before_angles, after_angles = before.predict(states), after.predict(states)
-    return {
-        "rows": rows,
-        "ids": None if test.ids is None else test.ids[rows],
-        "keypoints": states.reshape(count, -1, 2),
-        "teacher": test.actions[rows],
-        "before": before_angles,
-        "after": after_angles,
-        "error_before": euclidean_errors(before_angles, test.actions[rows]),
-        "error_after": euclidean_errors(after_angles, test.actions[rows]),
-    }
+    return Imitation(
+        rows=rows,
+        ids=None if test.ids is None else test.ids[rows],
+        keypoints=states.reshape(count, -1, 2),
+        teacher=test.actions[rows],
+        before=before_angles,
+        after=after_angles,
+        error_before=euclidean_errors(before_angles, test.actions[rows]),
+        error_after=euclidean_errors(after_angles, test.actions[rows]),
+    )
 
 
 def negative_gallery(
     policy: TrainedPolicy, train: DemoSet, influence: np.ndarray, misleading: np.ndarray,
     angle_error: np.ndarray, count: int,
-) -> dict:
+) -> Gallery:
     """The most negative training demonstrations, for a teacher to look at: keypoints, the
     recorded action and the action the policy predicts."""
     rows = np.argsort(influence, kind="stable")[:count]
-    return {
-        "rows": rows,
-        "ids": None if train.ids is None else train.ids[rows],
-        "keypoints": train.states[rows].reshape(len(rows), -1, 2),
-        "recorded": train.actions[rows],
-        "predicted": policy.predict(train.states[rows]),
-        "influence": np.asarray(influence)[rows],
-        "misleading": np.asarray(misleading)[rows],
-        "angle_error": np.asarray(angle_error)[rows],
-    }
+    return Gallery(
+        rows=rows,
+        ids=None if train.ids is None else train.ids[rows],
+        keypoints=train.states[rows].reshape(len(rows), -1, 2),
+        recorded=train.actions[rows],
+        predicted=policy.predict(train.states[rows]),
+        influence=np.asarray(influence)[rows],
+        misleading=np.asarray(misleading)[rows],
+        angle_error=np.asarray(angle_error)[rows],
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -541,40 +437,57 @@ class Stopwatch:
         self._last = now
 
 
+@dataclass(frozen=True)
+class Stages:
+    """One training set before, after Algorithm 1 at the paper's alpha, and for the oracle."""
+
+    handling: Handling
+    oracle_rows: np.ndarray
+    before: Evaluation
+    after: Evaluation
+    oracle: Evaluation
+
+
 def improvement(
     ts: TrainingSet, base: TrainedPolicy, influence: np.ndarray, cache: RefitCache,
     test: DemoSet,
-) -> tuple[dict, dict[str, np.ndarray], np.ndarray]:
-    """Fig. 5-7 on one set: before, after Algorithm 1 at the paper's alpha, and the oracle.
-
-    Returns (the set's scalars, per-test errors by stage, the rows Algorithm 1 removed)."""
+) -> Stages:
+    """Fig. 5-7 on one set: the test evaluations before, after Algorithm 1 at the paper's alpha,
+    and of the oracle."""
     handling = algorithm1(influence, PAPER_ALPHA)
     oracle_rows = np.flatnonzero(ts.misleading)
-    before = evaluate(base, test)
-    after = evaluate(cache.policy(handling.removed), test)
-    oracle = evaluate(cache.policy(oracle_rows), test)
-    scalars = {
-        "share": ts.share,
-        "n_train": len(ts.demos),
-        "n_misleading": int(ts.misleading.sum()),
-        "r": negative_proportion(influence),
-        "influence_balance": float(influence.sum() / np.abs(influence).sum()),
-        "n_negative": int((influence < 0).sum()),
-        "negative_misleading": int((influence[ts.misleading] < 0).sum()),
-        "angle_error_spearman": angle_error_correlation(influence, ts.misleading,
-                                                        ts.angle_error),
-        "derivation": base.info["derivation"],
-        "before": summary(before, []),
-        "after": {**summary(after, handling.removed), "alpha": PAPER_ALPHA,
-                  "r_after": handling.r_after},
-        "oracle": summary(oracle, oracle_rows),
-        "gap_recovered_pcr": gap_recovered(before["pcr"], after["pcr"], oracle["pcr"], 1.0),
-        "gap_recovered_mse": gap_recovered(before["mse"], after["mse"], oracle["mse"], 1e-3),
-        "detection": detection_quality(-influence, ts.misleading, handling.removed),
-        "test_errors_lower": float(np.mean(after["errors"] < before["errors"])),
-    }
-    errors = {"before": before["errors"], "after": after["errors"], "oracle": oracle["errors"]}
-    return scalars, errors, handling.removed
+    return Stages(handling, oracle_rows, evaluate(base, test),
+                  evaluate(cache.policy(handling.removed), test),
+                  evaluate(cache.policy(oracle_rows), test))
+
+
+def set_result(
+    ts: TrainingSet, influence: np.ndarray, derivation: DerivationReport, diagnostics: dict,
+    stages: Stages, shift: CovariateShift,
+) -> SetResult:
+    """What the report says about one training set."""
+    handling, before, after, oracle = stages.handling, stages.before, stages.after, stages.oracle
+    return SetResult(
+        share=ts.share,
+        n_train=len(ts.demos),
+        n_misleading=int(ts.misleading.sum()),
+        r=negative_proportion(influence),
+        influence_balance=float(influence.sum() / np.abs(influence).sum()),
+        n_negative=int((influence < 0).sum()),
+        negative_misleading=int((influence[ts.misleading] < 0).sum()),
+        angle_error_spearman=angle_error_correlation(influence, ts.misleading, ts.angle_error),
+        derivation=derivation,
+        before=before.outcome(0),
+        after=ImprovedOutcome(after.pcr, after.mse, len(handling.removed), PAPER_ALPHA,
+                              handling.r_after),
+        oracle=oracle.outcome(len(stages.oracle_rows)),
+        gap_recovered_pcr=gap_recovered(before.pcr, after.pcr, oracle.pcr, 1.0),
+        gap_recovered_mse=gap_recovered(before.mse, after.mse, oracle.mse, 1e-3),
+        detection=detection_quality(-influence, ts.misleading, handling.removed),
+        test_errors_lower=float(np.mean(after.errors < before.errors)),
+        influence_diagnostics=_plain_diagnostics(diagnostics),
+        covariate_shift=shift,
+    )
 
 
 def run_regime(
@@ -585,23 +498,25 @@ def run_regime(
     settings: Settings = FULL,
     seed: int = 0,
     progress: Progress = no_progress,
-) -> dict:
+) -> RegimeResult:
     """Every experiment of the reproduction on one generated benchmark (one regime).
 
-    Returns a dict of plain values, numpy arrays and DataFrames: per training set the base
-    policy's derivation, r, before/after/oracle scores, detection quality and the
-    covariate-shift check; the baselines; Table III; the alpha selection; the influence fidelity
-    sample; the arrays the figures draw (influences, labels, per-test errors, poses, the
-    gallery); the number of trainings and the seconds per stage.
+    Per training set the base policy's derivation, r, before/after/oracle scores, detection
+    quality and the covariate-shift check; the baselines; Table III; the alpha selection; the
+    influence fidelity sample; the arrays the figures draw (influences, labels, per-test errors,
+    poses, the gallery); the number of trainings and the seconds per stage.
     """
     regime, test, reference = bench.regime, bench.test, bench.reference
     sets = training_sets(bench)
     watch = Stopwatch()
 
     bases: dict[str, TrainedPolicy] = {}
+    derivations: dict[str, DerivationReport] = {}
     with progress(f"{regime}: deriving policies", len(sets)) as bar:
         for tag, ts in sets.items():
-            bases[tag] = derive(ts.demos, policy, seed=seed, max_iter=settings.base_iter)
+            bases[tag], derivations[tag] = fit_policy(
+                ts.demos, policy, seed=seed, max_iter=settings.base_iter, polish=False
+            )
             bar.advance()
     watch.lap("deriving policies")
 
@@ -615,14 +530,12 @@ def run_regime(
 
     caches = {tag: RefitCache(bases[tag], ts.demos, settings.refit_iter)
               for tag, ts in sets.items()}
-    per_set, errors, removed = {}, {}, {}
+    stages: dict[str, Stages] = {}
     with progress(f"{regime}: improving (alpha {PAPER_ALPHA}) and oracles", len(sets)) as bar:
         for tag, ts in sets.items():
-            per_set[tag], errors[tag], removed[tag] = improvement(
-                ts, bases[tag], influences[tag], caches[tag], test
-            )
-            per_set[tag]["influence_diagnostics"] = _plain_diagnostics(diagnostics[tag])
+            stages[tag] = improvement(ts, bases[tag], influences[tag], caches[tag], test)
             bar.advance()
+    removed = {tag: stage.handling.removed for tag, stage in stages.items()}
     watch.lap("improving and oracles")
 
     sweep = sets[share_tag(SWEEP_SHARE)]
@@ -631,21 +544,20 @@ def run_regime(
         bar.advance()
     watch.lap("alpha sweep")
 
-    baseline_rows = []
+    comparisons = {}
     with progress(f"{regime}: baselines", len(sets)) as bar:
         for tag, ts in sets.items():
-            baseline_rows += [{"set": tag, **row} for row in baselines(
-                influences[tag], removed[tag], caches[tag], test, ts.misleading, settings, seed
-            )]
+            comparisons[tag] = baselines(influences[tag], removed[tag], caches[tag], test,
+                                         ts.misleading, settings, seed)
             bar.advance()
     watch.lap("baselines")
 
+    shifts = {}
     with progress(f"{regime}: covariate shift (Table IV)", len(sets)) as bar:
         for tag, ts in sets.items():
             kept = np.ones(len(ts.demos), dtype=bool)
             kept[removed[tag]] = False
-            per_set[tag]["covariate_shift"] = covariate_shift(ts.demos.states[kept], test.states,
-                                                              seed)
+            shifts[tag] = covariate_shift(ts.demos.states[kept], test.states, seed)
             bar.advance()
     watch.lap("covariate shift")
 
@@ -674,41 +586,43 @@ def run_regime(
                                sweep.misleading, sweep.angle_error, settings.gallery)
     watch.lap("pictures")
 
-    return {
-        "regime": regime,
-        "seed": seed,
-        "policy": policy,
-        "detector": detector,
-        "settings": settings.to_dict(),
-        "sizes": {"train": len(bench.clean), "reference": len(reference), "test": len(test)},
-        "sets": per_set,
-        "table_iii": table_iii,
-        "table_iii_set": sweep.tag,
-        "baselines": pd.DataFrame(baseline_rows),
-        "alpha_selection": selection,
-        "fidelity": fidelity,
-        "fidelity_set": sweep.tag,
-        "imitation": imitation,
-        "imitation_set": poses.tag,
-        "gallery": gallery,
-        "gallery_set": sweep.tag,
-        "arrays": {
-            "influence": influences,
-            "misleading": {tag: ts.misleading for tag, ts in sets.items()},
-            "angle_error": {tag: ts.angle_error for tag, ts in sets.items()},
-            "test_errors": errors,
-        },
-        "trainings": len(sets) + sum(c.trainings for c in caches.values())
+    return RegimeResult(
+        regime=regime,
+        seed=seed,
+        policy=policy,
+        detector=detector,
+        settings=settings,
+        sizes=Sizes(train=len(bench.clean), reference=len(reference), test=len(test)),
+        sets={tag: set_result(ts, influences[tag], derivations[tag], diagnostics[tag],
+                              stages[tag], shifts[tag]) for tag, ts in sets.items()},
+        table_iii=table_iii,
+        table_iii_set=sweep.tag,
+        baselines=comparisons,
+        alpha_selection=selection,
+        fidelity=fidelity,
+        fidelity_set=sweep.tag,
+        imitation=imitation,
+        imitation_set=poses.tag,
+        gallery=gallery,
+        gallery_set=sweep.tag,
+        arrays=Arrays(
+            influence=influences,
+            misleading={tag: ts.misleading for tag, ts in sets.items()},
+            angle_error={tag: ts.angle_error for tag, ts in sets.items()},
+            test_errors={tag: StageErrors(st.before.errors, st.after.errors, st.oracle.errors)
+                         for tag, st in stages.items()},
+        ),
+        trainings=len(sets) + sum(c.trainings for c in caches.values())
         + 2 * (settings.fidelity_size + 1),
-        "seconds": watch.wall,
-        "cpu_seconds": watch.cpu,
-    }
+        seconds=watch.wall,
+        cpu_seconds=watch.cpu,
+    )
 
 
 def alpha_selection(
     base: TrainedPolicy, train: DemoSet, reference: DemoSet, cache: RefitCache,
-    table_iii: pd.DataFrame, detector: str, seed: int, progress: Progress, regime: str,
-) -> dict:
+    table_iii: list[SweepRow], detector: str, seed: int, progress: Progress, regime: str,
+) -> AlphaChoice:
     """Choose alpha without the test set, and compare with the best alpha in hindsight.
 
     The reference set is split by episode into a part that the influence is computed on and a
@@ -726,21 +640,20 @@ def alpha_selection(
             return mean_loss(cache.policy(removed), validation_part)
 
         chosen = select_alpha(influence, ALPHAS, validation_loss)
-    by_alpha = table_iii.set_index("alpha")
-    best = float(by_alpha["pcr"].max())
-    best_alphas = [float(a) for a in by_alpha.index[by_alpha["pcr"] == best]]
-    chosen_pcr = float(by_alpha.loc[chosen.alpha, "pcr"])
-    return {
-        "alpha": chosen.alpha,
-        "table": chosen.table,
-        "n_influence_part": len(influence_part),
-        "n_validation_part": len(validation_part),
-        "test_pcr_chosen": chosen_pcr,
-        "test_pcr_best": best,
-        "best_alphas": best_alphas,
-        "test_pcr_paper_alpha": float(by_alpha.loc[PAPER_ALPHA, "pcr"]),
-        "shortfall": best - chosen_pcr,
-    }
+    test_pcr = {row.alpha: row.pcr for row in table_iii}
+    best = max(test_pcr.values())
+    chosen_pcr = test_pcr[chosen.alpha]
+    return AlphaChoice(
+        alpha=chosen.alpha,
+        table=chosen.table,
+        n_influence_part=len(influence_part),
+        n_validation_part=len(validation_part),
+        test_pcr_chosen=chosen_pcr,
+        test_pcr_best=best,
+        best_alphas=[float(a) for a, value in test_pcr.items() if value == best],
+        test_pcr_paper_alpha=test_pcr[PAPER_ALPHA],
+        shortfall=best - chosen_pcr,
+    )
 
 
 def _plain_diagnostics(diagnostics: dict) -> dict:

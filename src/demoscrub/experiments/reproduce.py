@@ -19,11 +19,12 @@ import pandas as pd
 import torch
 
 from demoscrub.experiments.generator import generate_benchmark
-from demoscrub.experiments.paper import Settings, run_regime
+from demoscrub.experiments.paper import run_regime
+from demoscrub.experiments.results import RegimeResult, Settings
 from demoscrub.progress import progress_bar, relay, relayed_bar, start_relaying
 
 #: Draws the figures of one regime's results: name -> PNG bytes.
-Render = Callable[[dict], dict[str, bytes]]
+Render = Callable[[RegimeResult], dict[str, bytes]]
 
 
 @dataclass
@@ -31,7 +32,7 @@ class Runs:
     """What the experiments produced: results and figures per regime, and the detector study's
     table (None when it was not run)."""
 
-    results: dict[str, dict]
+    results: dict[str, RegimeResult]
     images: dict[str, bytes]
     detector_table: pd.DataFrame | None
 

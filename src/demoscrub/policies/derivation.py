@@ -53,6 +53,7 @@ def derive_policy(
     grad_tol: float = 1e-7,
     fit_normalisation: bool = True,
     polish: bool = True,
+    proximal: float = 0.0,
     quiet: bool = True,
 ) -> DerivationReport:
     """Train ``policy`` (a demoscrub :class:`Policy` or any module mapping a float64 state batch to
@@ -61,28 +62,34 @@ def derive_policy(
     ``grad_tol`` is on the gradient norm of the objective. The policy's parameters at call time are
     the starting point (``make_policy(..., seed=...)`` makes them reproducible); with
     ``fit_normalisation=False`` the standardisation buffers are kept (as leave-one-out refits need).
-    ``converged`` means a gradient norm of at most ``CONVERGED_GRAD_NORM``. ``polish=False`` skips
-    the Newton steps after L-BFGS: a good fit without the precise stationary point that influence
-    functions need.
+    ``converged`` means a gradient norm of at most ``CONVERGED_GRAD_NORM``. ``max_iter`` caps the
+    L-BFGS iterations. ``polish=False`` skips the Newton steps after L-BFGS: a good fit without the
+    precise stationary point that influence functions need.
+
+    ``proximal`` adds (proximal / 2) ||theta - theta_start||^2 to the objective, theta_start being
+    the parameters at call time: the damping of the influence solve turned into an objective, so
+    that a leave-one-out refit from theta_hat with it is what the damped influence predicts. The
+    report's ``train_loss`` is the mean training loss alone, its ``grad_norm`` that of the whole
+    objective.
     """
     start = time.perf_counter()
     s, a = as_tensor(states), as_tensor(actions)
     if fit_normalisation and isinstance(policy, Policy):
         policy.fit_normalisation(s, a)
     flat = FlatPolicy(policy, loss_fn, l2)
+    objective = _Objective(flat, proximal)
     if isinstance(policy, LinearPolicy) and loss_fn is mse:
-        _least_squares(policy, s, a, l2)
+        _least_squares(policy, s, a, l2, proximal)
         iterations = 1
     else:
-        iterations = _lbfgs(flat, s, a, max_iter, grad_tol, quiet)
+        iterations = _lbfgs(objective, s, a, max_iter, grad_tol, quiet)
         if polish:
-            iterations += _newton_polish(flat, s, a, grad_tol, quiet)
-    theta = flat.theta().requires_grad_(True)
-    objective = flat.objective(theta, s, a)
-    (grad,) = torch.autograd.grad(objective, theta)
+            iterations += _newton_polish(objective, s, a, grad_tol, quiet)
+    theta = flat.theta()
+    _, grad = objective.value_and_grad(theta, s, a)
     grad_norm = float(grad.norm())
     return DerivationReport(
-        train_loss=float(flat.losses(theta, s, a).mean().detach()),
+        train_loss=float(flat.losses(theta, s, a).mean()),
         grad_norm=grad_norm,
         iterations=iterations,
         converged=grad_norm <= CONVERGED_GRAD_NORM,
@@ -91,22 +98,51 @@ def derive_policy(
     )
 
 
-def _least_squares(policy: LinearPolicy, s: torch.Tensor, a: torch.Tensor, l2: float) -> None:
-    """Exact minimiser of mean_n mean_j (pi(s_n)_j - a_nj)^2 + (l2/2)||theta||^2, per output j."""
+class _Objective:
+    """The training objective of a flat policy plus the proximal term around its starting
+    parameters."""
+
+    def __init__(self, flat: FlatPolicy, proximal: float) -> None:
+        self.flat, self.proximal = flat, proximal
+        self.anchor = flat.theta()
+
+    def __call__(self, theta: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        value = self.flat.objective(theta, s, a)
+        if self.proximal:
+            value = value + 0.5 * self.proximal * (theta - self.anchor).pow(2).sum()
+        return value
+
+    def value_and_grad(self, theta: torch.Tensor, s: torch.Tensor, a: torch.Tensor):
+        theta = theta.detach().requires_grad_(True)
+        value = self(theta, s, a)
+        (grad,) = torch.autograd.grad(value, theta)
+        return value.detach(), grad
+
+
+def _least_squares(
+    policy: LinearPolicy, s: torch.Tensor, a: torch.Tensor, l2: float, proximal: float = 0.0
+) -> None:
+    """Exact minimiser of mean_n mean_j (pi(s_n)_j - a_nj)^2 + (l2/2)||theta||^2
+    + (proximal/2)||theta - theta_start||^2, per output j."""
     x = torch.cat([policy.state_norm(s), torch.ones(len(s), 1, dtype=s.dtype)], dim=1)
     y = policy.action_norm(a)
     n, k = a.shape
     scale2 = policy.action_norm.scale**2
-    if l2 == 0:
+    if l2 == 0 and proximal == 0:
         # Minimum-norm least squares: rank-deficient states (a constant or duplicated column) do
         # not make the problem fail, they only leave directions the loss does not see.
         coef = torch.linalg.lstsq(x, y, driver="gelsd").solution.T
     else:
+        start = torch.cat([policy.core.weight, policy.core.bias[:, None]], dim=1).detach()
         gram = x.T @ x
         eye = torch.eye(x.shape[1], dtype=s.dtype)
+        weight = n * k / (2 * scale2)
         coef = torch.stack(
             [
-                torch.linalg.solve(gram + (l2 * n * k / (2 * scale2[j])) * eye, x.T @ y[:, j])
+                torch.linalg.solve(
+                    gram + ((l2 + proximal) * weight[j]) * eye,
+                    x.T @ y[:, j] + proximal * weight[j] * start[j],
+                )
                 for j in range(k)
             ]
         )
@@ -115,15 +151,8 @@ def _least_squares(policy: LinearPolicy, s: torch.Tensor, a: torch.Tensor, l2: f
         policy.core.bias.copy_(coef[:, -1])
 
 
-def _objective_and_grad(flat: FlatPolicy, theta: torch.Tensor, s: torch.Tensor, a: torch.Tensor):
-    theta = theta.detach().requires_grad_(True)
-    value = flat.objective(theta, s, a)
-    (grad,) = torch.autograd.grad(value, theta)
-    return value.detach(), grad
-
-
 def _newton_polish(
-    flat: FlatPolicy,
+    objective: _Objective,
     s: torch.Tensor,
     a: torch.Tensor,
     grad_tol: float,
@@ -134,10 +163,12 @@ def _newton_polish(
     """Damped Newton steps (Levenberg-Marquardt on the exact Hessian, solved by CG) after L-BFGS.
 
     First-order methods stall far from the gradient tolerance on a network; near a minimum Newton
-    steps converge quadratically, and a step is only taken when it lowers the objective.
+    steps converge quadratically, and a step is only taken when it lowers the objective. The
+    proximal term's Hessian is proximal * I, so it joins the damping of the solve.
     """
+    flat = objective.flat
     theta = flat.theta()
-    value, grad = _objective_and_grad(flat, theta, s, a)
+    value, grad = objective.value_and_grad(theta, s, a)
     op = Curvature(flat, theta, s, a, "hessian")
     mu = 1e-3 * max(abs(v) for v in extreme_eigenvalues(op.matvec, op.size, iters=15))
     taken = 0
@@ -147,9 +178,11 @@ def _newton_polish(
                 break
             op = Curvature(flat, theta, s, a, "hessian")
             for _attempt in range(6):
-                step = solve_cg(op.matvec, grad, mu, tol=1e-8, max_iter=cg_iter).x
+                step = solve_cg(
+                    op.matvec, grad, mu + objective.proximal, tol=1e-8, max_iter=cg_iter
+                ).x
                 candidate = theta - step
-                cand_value, cand_grad = _objective_and_grad(flat, candidate, s, a)
+                cand_value, cand_grad = objective.value_and_grad(candidate, s, a)
                 if cand_value <= value and cand_grad.norm() < grad.norm():
                     theta, value, grad = candidate, cand_value, cand_grad
                     mu /= 4
@@ -164,14 +197,25 @@ def _newton_polish(
     return taken
 
 
+#: L-BFGS iterations per call of the optimiser, between updates of the progress bar.
+LBFGS_CHUNK = 50
+
+
 def _lbfgs(
-    flat: FlatPolicy, s: torch.Tensor, a: torch.Tensor, max_iter: int, grad_tol: float, quiet: bool
+    objective: _Objective,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    max_iter: int,
+    grad_tol: float,
+    quiet: bool,
 ) -> int:
+    flat = objective.flat
     params = [p for p in flat.module.parameters() if p.requires_grad]
+    anchor = objective.anchor.split(flat.numels)
     optimizer = torch.optim.LBFGS(
         params,
         lr=1.0,
-        max_iter=50,
+        max_iter=LBFGS_CHUNK,
         history_size=50,
         tolerance_grad=grad_tol,
         tolerance_change=0.0,
@@ -183,12 +227,20 @@ def _lbfgs(
         loss = flat.loss_fn(flat.module(s), a).mean()
         if flat.l2:
             loss = loss + 0.5 * flat.l2 * sum(p.pow(2).sum() for p in params)
+        if objective.proximal:
+            loss = loss + 0.5 * objective.proximal * sum(
+                (p - p0.view_as(p)).pow(2).sum() for p, p0 in zip(params, anchor, strict=True)
+            )
         loss.backward()
         return loss
 
     done = 0
+    group = optimizer.param_groups[0]
     with progress_bar("deriving policy (L-BFGS)", total=max_iter, quiet=quiet) as bar:
         while done < max_iter:
+            # The last call is shorter, so that max_iter is the budget however it divides.
+            chunk = min(LBFGS_CHUNK, max_iter - done)
+            group["max_iter"], group["max_eval"] = chunk, chunk * 5 // 4
             before = optimizer.state[params[0]].get("n_iter", 0)
             loss = optimizer.step(closure)
             after = optimizer.state[params[0]].get("n_iter", 0)
@@ -197,7 +249,7 @@ def _lbfgs(
             grad_norm = torch.cat([p.grad.reshape(-1) for p in params]).norm()
             bar.advance(step)
             bar.update(info=f"loss {loss.item():.4g} |grad| {grad_norm.item():.2g}")
-            if grad_norm <= grad_tol or after - before < 50:
+            if grad_norm <= grad_tol or after - before < chunk:
                 # L-BFGS stopped early inside step(): converged or no further progress possible.
                 break
     return done

@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from demoscrub.experiments.results import RegimeResult
 from demoscrub.nao.keypoints import ARM_JOINTS
 from demoscrub.robot.render import draw_nao, draw_performer
 
@@ -33,9 +34,9 @@ def _grid(count: int, columns: int, size: tuple[float, float]) -> tuple[Figure, 
     return fig, axes[:count]
 
 
-def influence_figure(results: Mapping) -> Figure:
+def influence_figure(result: RegimeResult) -> Figure:
     """Fig. 3: the influence of every training demonstration, normal and misleading, per set."""
-    influence, misleading = results["arrays"]["influence"], results["arrays"]["misleading"]
+    influence, misleading = result.arrays.influence, result.arrays.misleading
     fig, axes = _grid(len(influence), 3, (4.2, 3.0))
     for ax, (tag, values) in zip(axes, influence.items(), strict=True):
         flags = np.asarray(misleading[tag], dtype=bool)
@@ -50,58 +51,61 @@ def influence_figure(results: Mapping) -> Figure:
         ax.set_ylabel("influence $I_n$")
         ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
     axes[0].legend(loc="lower left", markerscale=3, fontsize=8)
-    fig.suptitle(f"Influence of each training demonstration ({results['regime']})")
+    fig.suptitle(f"Influence of each training demonstration ({result.regime})")
     fig.tight_layout()
     return fig
 
 
-def angle_error_figure(results: Mapping) -> Figure:
+def angle_error_figure(result: RegimeResult) -> Figure:
     """Fig. 4: |negative influence| against the angle error of each misleading demonstration."""
-    arrays, sets = results["arrays"], results["sets"]
-    tags = [tag for tag in arrays["influence"] if sets[tag]["n_misleading"]]
+    arrays, sets = result.arrays, result.sets
+    tags = [tag for tag in arrays.influence if sets[tag].n_misleading]
     fig, axes = _grid(len(tags), 3, (4.2, 3.0))
     for ax, tag in zip(axes, tags, strict=True):
-        influence = np.asarray(arrays["influence"][tag])
-        chosen = np.asarray(arrays["misleading"][tag], dtype=bool) & (influence < 0)
-        ax.scatter(np.asarray(arrays["angle_error"][tag])[chosen], -influence[chosen], s=5,
+        influence = np.asarray(arrays.influence[tag])
+        chosen = np.asarray(arrays.misleading[tag], dtype=bool) & (influence < 0)
+        ax.scatter(np.asarray(arrays.angle_error[tag])[chosen], -influence[chosen], s=5,
                    color=MISLEADING_COLOUR, rasterized=True)
-        rho = sets[tag]["angle_error_spearman"]
+        rho = sets[tag].angle_error_spearman
         ax.set_title(f"{set_label(tag)}: Spearman {_fmt(rho, 2)}")
         ax.set_xlabel("angle error (rad)")
         ax.set_ylabel("|negative influence|")
         ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
     fig.suptitle(f"Misleading demonstrations: negative influence vs angle error "
-                 f"({results['regime']})")
+                 f"({result.regime})")
     fig.tight_layout()
     return fig
 
 
-def improvement_figure(results: Mapping, metric: str) -> Figure:
+def improvement_figure(result: RegimeResult, metric: str) -> Figure:
     """Fig. 5 (``pcr``) and 6 (``mse``): before, after (alpha 0.10) and oracle per set."""
-    sets = results["sets"]
+    sets = result.sets
     tags = list(sets)
+    stages = {"before": [s.before for s in sets.values()],
+              "after": [s.after for s in sets.values()],
+              "oracle": [s.oracle for s in sets.values()]}
     fig = Figure(figsize=(7.5, 3.6))
     ax = fig.subplots()
     width = 0.27
-    for k, stage in enumerate(("before", "after", "oracle")):
-        values = [sets[tag][stage][metric] for tag in tags]
+    for k, (stage, outcomes) in enumerate(stages.items()):
+        values = [o.pcr if metric == "pcr" else o.mse for o in outcomes]
         ax.bar(np.arange(len(tags)) + (k - 1) * width, values, width, label=stage,
                color=STAGE_COLOURS[stage])
     ax.set_xticks(np.arange(len(tags)), [set_label(t) for t in tags], fontsize=8)
     ax.set_ylabel("PCR (%)" if metric == "pcr" else "MSE (rad$^2$)")
     ax.legend(fontsize=8)
     name = "PCR" if metric == "pcr" else "MSE"
-    ax.set_title(f"{name} on the test set before and after improvement ({results['regime']})")
+    ax.set_title(f"{name} on the test set before and after improvement ({result.regime})")
     fig.tight_layout()
     return fig
 
 
-def test_errors_figure(results: Mapping) -> Figure:
+def test_errors_figure(result: RegimeResult) -> Figure:
     """Fig. 7: each test demonstration's Euclidean error before against after, per set."""
-    errors = results["arrays"]["test_errors"]
+    errors = result.arrays.test_errors
     fig, axes = _grid(len(errors), 3, (3.4, 3.2))
     for ax, (tag, stages) in zip(axes, errors.items(), strict=True):
-        before, after = np.asarray(stages["before"]), np.asarray(stages["after"])
+        before, after = np.asarray(stages.before), np.asarray(stages.after)
         top = float(max(before.max(), after.max(), 0.5)) * 1.05
         ax.scatter(before, after, s=2, alpha=0.5, color=STAGE_COLOURS["after"], rasterized=True)
         ax.plot([0, top], [0, top], color="k", lw=0.6)
@@ -110,73 +114,73 @@ def test_errors_figure(results: Mapping) -> Figure:
         ax.set_xlim(0, top)
         ax.set_ylim(0, top)
         ax.set_aspect("equal")
-        lower = results["sets"][tag]["test_errors_lower"]
+        lower = result.sets[tag].test_errors_lower
         ax.set_title(f"{set_label(tag)}: {100 * lower:.0f}% lower", fontsize=9)
         ax.set_xlabel("error before (rad)")
         ax.set_ylabel("error after (rad)")
-    fig.suptitle(f"Per-test-demonstration error before and after ({results['regime']})")
+    fig.suptitle(f"Per-test-demonstration error before and after ({result.regime})")
     fig.tight_layout()
     return fig
 
 
-def alpha_figure(results: Mapping, paper_pcr: Mapping[float, float]) -> Figure:
+def alpha_figure(result: RegimeResult, paper_pcr: Mapping[float, float]) -> Figure:
     """Table III as a curve: test PCR of the improved Z_tr,8% against alpha, beside the paper's."""
-    table = results["table_iii"]
+    table = result.table_iii
     fig = Figure(figsize=(5.5, 3.4))
     ax = fig.subplots()
-    ax.plot(table["alpha"], table["pcr"], "-o", label="this benchmark")
+    ax.plot([row.alpha for row in table], [row.pcr for row in table], "-o",
+            label="this benchmark")
     ax.plot(list(paper_pcr), list(paper_pcr.values()), "--s", color="0.5",
             label="the paper (its data)")
-    selection = results["alpha_selection"]
-    ax.axvline(selection["alpha"], color="tab:orange", lw=1,
-               label=f"chosen without test set ({selection['alpha']:.2f})")
+    chosen = result.alpha_selection.alpha
+    ax.axvline(chosen, color="tab:orange", lw=1, label=f"chosen without test set ({chosen:.2f})")
     ax.set_xlabel(r"$\alpha$")
     ax.set_ylabel("test PCR (%)")
     ax.legend(fontsize=8)
-    ax.set_title(f"{set_label(results['table_iii_set'])} improved at each alpha "
-                 f"({results['regime']})", fontsize=10)
+    ax.set_title(f"{set_label(result.table_iii_set)} improved at each alpha "
+                 f"({result.regime})", fontsize=10)
     fig.tight_layout()
     return fig
 
 
-def baselines_figure(results: Mapping) -> Figure:
+def baselines_figure(result: RegimeResult) -> Figure:
     """Test PCR of Algorithm 1 and the comparison strategies, per set, beside before/oracle."""
-    table: pd.DataFrame = results["baselines"]
-    sets = results["sets"]
+    sets = result.sets
     tags = list(sets)
-    methods = ["before", "algorithm 1 (alpha 0.10)", *table["method"].unique(), "oracle"]
+    strategies = {tag: {b.method: b.outcome.pcr for b in result.baselines[tag]} for tag in tags}
+    names = dict.fromkeys(name for pcrs in strategies.values() for name in pcrs)
+    methods = {
+        "before": [sets[t].before.pcr for t in tags],
+        "algorithm 1 (alpha 0.10)": [sets[t].after.pcr for t in tags],
+        **{name: [strategies[t][name] for t in tags] for name in names},
+        "oracle": [sets[t].oracle.pcr for t in tags],
+    }
     colours = {"before": STAGE_COLOURS["before"], "algorithm 1 (alpha 0.10)":
                STAGE_COLOURS["after"], "oracle": STAGE_COLOURS["oracle"]}
     others = iter(("tab:orange", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive"))
     fig = Figure(figsize=(10.0, 3.6))
     ax = fig.subplots()
     width = 0.8 / len(methods)
-    for k, method in enumerate(methods):
-        if method in ("before", "oracle"):
-            values = [sets[t][method]["pcr"] for t in tags]
-        elif method.startswith("algorithm 1"):
-            values = [sets[t]["after"]["pcr"] for t in tags]
-        else:
-            chosen = table[table["method"] == method].set_index("set")
-            values = [chosen.loc[t, "pcr"] for t in tags]
+    for k, (method, values) in enumerate(methods.items()):
         ax.bar(np.arange(len(tags)) + (k - (len(methods) - 1) / 2) * width, values, width,
                label=method, color=colours.get(method) or next(others))
     ax.set_xticks(np.arange(len(tags)), [set_label(t) for t in tags], fontsize=8)
     ax.set_ylabel("test PCR (%)")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    ax.set_title(f"Handling strategies ({results['regime']})")
+    ax.set_title(f"Handling strategies ({result.regime})")
     fig.tight_layout()
     return fig
 
 
-def fidelity_figure(results: Mapping) -> Figure:
+def fidelity_figure(result: RegimeResult) -> Figure:
     """Predicted influence against the actual leave-one-out change of the reference loss."""
-    fidelity = results["fidelity"]
+    fidelity = result.fidelity
     fig = Figure(figsize=(8.0, 3.6))
     axes = fig.subplots(1, 2)
-    predicted = np.asarray(fidelity["predicted"])
-    for ax, variant in zip(axes, ("plain", "proximal"), strict=True):
-        actual = np.asarray(fidelity[f"actual_{variant}"])
+    predicted = np.asarray(fidelity.predicted)
+    retrainings = (("plain", fidelity.plain), ("proximal", fidelity.proximal))
+    for ax, (variant, retraining) in zip(axes, retrainings, strict=True):
+        actual = np.asarray(retraining.actual)
         ax.scatter(predicted, actual, s=14)
         low = float(min(predicted.min(), actual.min()))
         high = float(max(predicted.max(), actual.max()))
@@ -184,10 +188,8 @@ def fidelity_figure(results: Mapping) -> Figure:
         ax.set_xlabel("predicted $I_n$")
         ax.set_ylabel("actual $\\Delta L_{ref}$")
         ax.ticklabel_format(style="sci", scilimits=(-2, 2))
-        ax.set_title(f"{variant} retraining: Pearson {_fmt(fidelity[f'pearson_{variant}'], 3)}",
-                     fontsize=9)
-    fig.suptitle(f"Influence fidelity, {set_label(results['fidelity_set'])} "
-                 f"({results['regime']})")
+        ax.set_title(f"{variant} retraining: Pearson {_fmt(retraining.pearson, 3)}", fontsize=9)
+    fig.suptitle(f"Influence fidelity, {set_label(result.fidelity_set)} ({result.regime})")
     fig.tight_layout()
     return fig
 
@@ -214,31 +216,31 @@ def _nao(ax, angles: np.ndarray, title: str) -> None:
     ax.set_title(title, fontsize=8)
 
 
-def imitation_figure(results: Mapping) -> Figure:
+def imitation_figure(result: RegimeResult) -> Figure:
     """Fig. 8: test poses, the performer's key joints beside the Nao posed by the teacher's
     angles, the corrupted set's policy and the improved set's policy."""
-    shown = results["imitation"]
-    label = set_label(results["imitation_set"])
-    count = len(shown["rows"])
+    shown = result.imitation
+    label = set_label(result.imitation_set)
+    count = len(shown.rows)
     fig = Figure(figsize=(10.0, 2.6 * count))
     axes = fig.subplots(count, 4, squeeze=False)
     for i in range(count):
-        _performer(axes[i, 0], shown["keypoints"][i], f"test demo {shown['rows'][i]}")
-        _nao(axes[i, 1], shown["teacher"][i], "teacher's angles")
-        _nao(axes[i, 2], shown["before"][i],
-             f"policy of {label}\nerror {shown['error_before'][i]:.2f} rad")
-        _nao(axes[i, 3], shown["after"][i],
-             f"policy of improved {label}\nerror {shown['error_after'][i]:.2f} rad")
-    fig.suptitle(f"Imitation of random test poses ({results['regime']})")
+        _performer(axes[i, 0], shown.keypoints[i], f"test demo {shown.rows[i]}")
+        _nao(axes[i, 1], shown.teacher[i], "teacher's angles")
+        _nao(axes[i, 2], shown.before[i],
+             f"policy of {label}\nerror {shown.error_before[i]:.2f} rad")
+        _nao(axes[i, 3], shown.after[i],
+             f"policy of improved {label}\nerror {shown.error_after[i]:.2f} rad")
+    fig.suptitle(f"Imitation of random test poses ({result.regime})")
     fig.tight_layout()
     return fig
 
 
-def gallery_figure(results: Mapping) -> Figure:
+def gallery_figure(result: RegimeResult) -> Figure:
     """The most negative training demonstrations: key joints, the Nao posed by the recorded
     action and by the policy's prediction."""
-    shown = results["gallery"]
-    count = len(shown["rows"])
+    shown = result.gallery
+    count = len(shown.rows)
     columns = 2
     fig = Figure(figsize=(7.2 * columns / 2 * 1.5, 2.5 * -(-count // columns)))
     axes = fig.subplots(-(-count // columns), 3 * columns, squeeze=False).ravel()
@@ -246,14 +248,14 @@ def gallery_figure(results: Mapping) -> Figure:
         ax.set_visible(False)
     for i in range(count):
         ax_kp, ax_rec, ax_pred = axes[3 * i: 3 * i + 3]
-        kind = "misleading" if shown["misleading"][i] else "normal"
-        _performer(ax_kp, shown["keypoints"][i],
-                   f"#{i + 1} row {shown['rows'][i]} ({kind})\nI = {shown['influence'][i]:.2e}")
-        _nao(ax_rec, shown["recorded"][i],
-             f"recorded action\nangle error {shown['angle_error'][i]:.2f} rad")
-        _nao(ax_pred, shown["predicted"][i], "policy's prediction")
-    fig.suptitle(f"Most negative demonstrations of {set_label(results['gallery_set'])} "
-                 f"({results['regime']})")
+        kind = "misleading" if shown.misleading[i] else "normal"
+        _performer(ax_kp, shown.keypoints[i],
+                   f"#{i + 1} row {shown.rows[i]} ({kind})\nI = {shown.influence[i]:.2e}")
+        _nao(ax_rec, shown.recorded[i],
+             f"recorded action\nangle error {shown.angle_error[i]:.2f} rad")
+        _nao(ax_pred, shown.predicted[i], "policy's prediction")
+    fig.suptitle(f"Most negative demonstrations of {set_label(result.gallery_set)} "
+                 f"({result.regime})")
     fig.tight_layout()
     return fig
 

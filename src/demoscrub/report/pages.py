@@ -22,8 +22,12 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from demoscrub.atomic import atomic_path, write_text
+from demoscrub.experiments.results import RegimeResult
 from demoscrub.metrics import COVARIATE_SHIFT_AUC
 from demoscrub.report import figures
+from demoscrub.serial import jsonable
+
+Results = Mapping[str, RegimeResult]
 
 #: The paper's numbers (its private data), shown beside ours and labelled as the paper's.
 PAPER_TABLE_III = {0.0: 82.13, 0.05: 83.84, 0.10: 84.09, 0.15: 83.02, 0.20: 81.92,
@@ -90,210 +94,210 @@ def set_label(tag: str) -> str:
 # Tables (DataFrames of formatted strings)
 
 
-def headline(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def headline(results: Results) -> pd.DataFrame:
     """What ``make demo`` prints: per regime and set, test PCR before, after (alpha 0.10) and
     with the misleading demonstrations removed by hand, the gap recovered, detection AUROC."""
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
+        for tag, s in result.sets.items():
             rows.append({
                 "regime": regime,
                 "set": set_label(tag),
-                "PCR before": fmt(s["before"]["pcr"], 1),
-                "PCR after": fmt(s["after"]["pcr"], 1),
-                "PCR oracle": fmt(s["oracle"]["pcr"], 1),
-                "gap recovered": percent(s["gap_recovered_pcr"]),
-                "AUROC": fmt(s["detection"]["auroc"], 3),
-                "removed": fmt(s["after"]["n_removed"]),
+                "PCR before": fmt(s.before.pcr, 1),
+                "PCR after": fmt(s.after.pcr, 1),
+                "PCR oracle": fmt(s.oracle.pcr, 1),
+                "gap recovered": percent(s.gap_recovered_pcr),
+                "AUROC": fmt(s.detection.auroc, 3),
+                "removed": fmt(s.after.n_removed),
             })
     return pd.DataFrame(rows)
 
 
-def chosen_alpha_lines(results: Mapping[str, Mapping]) -> list[str]:
+def chosen_alpha_lines(results: Results) -> list[str]:
     """One line per regime: the alpha chosen without the test set, against hindsight."""
     lines = []
     for regime, result in results.items():
-        sel = result["alpha_selection"]
-        best = ", ".join(f"{a:.2f}" for a in sel["best_alphas"])
+        sel = result.alpha_selection
+        best = ", ".join(f"{a:.2f}" for a in sel.best_alphas)
         lines.append(
-            f"{regime}: chosen alpha {sel['alpha']:.2f} (reference split, no test data) -> "
-            f"test PCR {sel['test_pcr_chosen']:.1f} on {set_label(result['table_iii_set'])}; "
-            f"best in hindsight {best} -> {sel['test_pcr_best']:.1f}; "
-            f"the paper's 0.10 -> {sel['test_pcr_paper_alpha']:.1f}"
+            f"{regime}: chosen alpha {sel.alpha:.2f} (reference split, no test data) -> "
+            f"test PCR {sel.test_pcr_chosen:.1f} on {set_label(result.table_iii_set)}; "
+            f"best in hindsight {best} -> {sel.test_pcr_best:.1f}; "
+            f"the paper's 0.10 -> {sel.test_pcr_paper_alpha:.1f}"
         )
     return lines
 
 
-def headline_text(results: Mapping[str, Mapping]) -> str:
+def headline_text(results: Results) -> str:
     """The headline as plain text for a terminal."""
     table = headline(results).to_string(index=False)
     return table + "\n\n" + "\n".join(chosen_alpha_lines(results)) + "\n"
 
 
-def headline_json(results: Mapping[str, Mapping]) -> dict:
+def headline_json(results: Results) -> dict:
     """The headline's numbers, unformatted, for ``--json``."""
     out = {}
     for regime, result in results.items():
-        sel = result["alpha_selection"]
+        sel = result.alpha_selection
         out[regime] = {
             "sets": {
                 tag: {
-                    "pcr_before": s["before"]["pcr"],
-                    "pcr_after": s["after"]["pcr"],
-                    "pcr_oracle": s["oracle"]["pcr"],
-                    "gap_recovered": s["gap_recovered_pcr"],
-                    "auroc": s["detection"]["auroc"],
-                    "n_removed": s["after"]["n_removed"],
+                    "pcr_before": s.before.pcr,
+                    "pcr_after": s.after.pcr,
+                    "pcr_oracle": s.oracle.pcr,
+                    "gap_recovered": s.gap_recovered_pcr,
+                    "auroc": s.detection.auroc,
+                    "n_removed": s.after.n_removed,
                 }
-                for tag, s in result["sets"].items()
+                for tag, s in result.sets.items()
             },
-            "chosen_alpha": sel["alpha"],
-            "best_alphas": sel["best_alphas"],
-            "test_pcr_chosen": sel["test_pcr_chosen"],
-            "test_pcr_best": sel["test_pcr_best"],
+            "chosen_alpha": sel.alpha,
+            "best_alphas": sel.best_alphas,
+            "test_pcr_chosen": sel.test_pcr_chosen,
+            "test_pcr_best": sel.test_pcr_best,
         }
     return out
 
 
-def table_iii(result: Mapping) -> pd.DataFrame:
-    frame = result["table_iii"]
+def table_iii(result: RegimeResult) -> pd.DataFrame:
+    rows = result.table_iii
     return pd.DataFrame({
-        "alpha": [f"{a:.2f}" for a in frame["alpha"]],
-        "removed": [fmt(int(v)) for v in frame["n_removed"]],
-        "misleading removed": [fmt(int(v)) for v in frame["n_misleading_removed"]],
-        "r after": [fmt(v, 3) for v in frame["r_after"]],
-        "PCR": [fmt(v, 2) for v in frame["pcr"]],
-        "MSE": [fmt(v, 4) for v in frame["mse"]],
-        "paper's PCR": [fmt(PAPER_TABLE_III.get(round(float(a), 2)), 2) for a in frame["alpha"]],
+        "alpha": [f"{row.alpha:.2f}" for row in rows],
+        "removed": [fmt(row.n_removed) for row in rows],
+        "misleading removed": [fmt(row.n_misleading_removed) for row in rows],
+        "r after": [fmt(row.r_after, 3) for row in rows],
+        "PCR": [fmt(row.pcr, 2) for row in rows],
+        "MSE": [fmt(row.mse, 4) for row in rows],
+        "paper's PCR": [fmt(PAPER_TABLE_III.get(round(row.alpha, 2)), 2) for row in rows],
     })
 
 
-def influence_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def influence_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
-            n_mis = s["n_misleading"]
+        for tag, s in result.sets.items():
+            n_mis = s.n_misleading
             rows.append({
-                "regime": regime, "set": set_label(tag), "r": fmt(s["r"], 3),
-                "negative": fmt(s["n_negative"]),
+                "regime": regime, "set": set_label(tag), "r": fmt(s.r, 3),
+                "negative": fmt(s.n_negative),
                 "misleading": fmt(n_mis),
-                "misleading with I < 0": fmt(s["negative_misleading"]) if n_mis else "–",
-                "share": percent(s["negative_misleading"] / n_mis) if n_mis else "–",
-                "Spearman |I| vs angle error": fmt(s["angle_error_spearman"], 3),
+                "misleading with I < 0": fmt(s.negative_misleading) if n_mis else "–",
+                "share": percent(s.negative_misleading / n_mis) if n_mis else "–",
+                "Spearman |I| vs angle error": fmt(s.angle_error_spearman, 3),
             })
     return pd.DataFrame(rows)
 
 
-def improvement_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def improvement_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
+        for tag, s in result.sets.items():
             rows.append({
                 "regime": regime, "set": set_label(tag),
-                "PCR before": fmt(s["before"]["pcr"]), "after": fmt(s["after"]["pcr"]),
-                "oracle": fmt(s["oracle"]["pcr"]),
-                "PCR gap recovered": percent(s["gap_recovered_pcr"]),
-                "MSE before": fmt(s["before"]["mse"], 4), "after ": fmt(s["after"]["mse"], 4),
-                "oracle ": fmt(s["oracle"]["mse"], 4),
-                "MSE gap recovered": percent(s["gap_recovered_mse"]),
-                "test errors lower": percent(s["test_errors_lower"]),
+                "PCR before": fmt(s.before.pcr), "after": fmt(s.after.pcr),
+                "oracle": fmt(s.oracle.pcr),
+                "PCR gap recovered": percent(s.gap_recovered_pcr),
+                "MSE before": fmt(s.before.mse, 4), "after ": fmt(s.after.mse, 4),
+                "oracle ": fmt(s.oracle.mse, 4),
+                "MSE gap recovered": percent(s.gap_recovered_mse),
+                "test errors lower": percent(s.test_errors_lower),
             })
     return pd.DataFrame(rows)
 
 
-def covariate_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def covariate_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
-            shift = s["covariate_shift"]
+        for tag, s in result.sets.items():
+            shift = s.covariate_shift
             rows.append({
                 "regime": regime, "improved set": set_label(tag),
-                "AUC (normalised key joints)": fmt(shift["auc"], 3),
-                f"< {COVARIATE_SHIFT_AUC:.2f}": fmt(shift["no_shift"]),
-                "AUC (raw pixels)": fmt(shift["auc_pixels"], 3),
+                "AUC (normalised key joints)": fmt(shift.auc, 3),
+                f"< {COVARIATE_SHIFT_AUC:.2f}": fmt(shift.no_shift),
+                "AUC (raw pixels)": fmt(shift.auc_pixels, 3),
                 "paper's AUC": fmt(PAPER_TABLE_IV.get(tag), 2),
             })
     return pd.DataFrame(rows)
 
 
-def detection_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def detection_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
-            if not s["n_misleading"]:
+        for tag, s in result.sets.items():
+            if not s.n_misleading:
                 continue
-            d = s["detection"]
+            d = s.detection
             rows.append({
-                "regime": regime, "set": set_label(tag), "AUROC": fmt(d["auroc"], 3),
-                "average precision": fmt(d["average_precision"], 3),
-                "removed (alpha 0.10)": fmt(d["n_removed"]),
-                "misleading among removed": percent(d["precision"]),
-                "misleading removed (recall)": percent(d["recall"]),
+                "regime": regime, "set": set_label(tag), "AUROC": fmt(d.auroc, 3),
+                "average precision": fmt(d.average_precision, 3),
+                "removed (alpha 0.10)": fmt(d.n_removed),
+                "misleading among removed": percent(d.precision),
+                "misleading removed (recall)": percent(d.recall),
             })
     return pd.DataFrame(rows)
 
 
-def baselines_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def baselines_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
-            d = s["detection"]
+        for tag, s in result.sets.items():
+            d = s.detection
             rows.append({
                 "regime": regime, "set": set_label(tag), "method": "Algorithm 1 (alpha 0.10)",
-                "removed": fmt(s["after"]["n_removed"]), "PCR": fmt(s["after"]["pcr"]),
-                "MSE": fmt(s["after"]["mse"], 4), "AUROC": fmt(d["auroc"], 3),
-                "precision": percent(d["precision"]), "recall": percent(d["recall"]),
+                "removed": fmt(s.after.n_removed), "PCR": fmt(s.after.pcr),
+                "MSE": fmt(s.after.mse, 4), "AUROC": fmt(d.auroc, 3),
+                "precision": percent(d.precision), "recall": percent(d.recall),
             })
-            for row in result["baselines"][result["baselines"]["set"] == tag].itertuples():
+            for baseline in result.baselines[tag]:
+                outcome, d = baseline.outcome, baseline.detection
                 rows.append({
-                    "regime": regime, "set": set_label(tag), "method": row.method,
-                    "removed": fmt(int(row.n_removed)), "PCR": fmt(row.pcr),
-                    "MSE": fmt(row.mse, 4), "AUROC": fmt(_none(row.auroc), 3),
-                    "precision": percent(_none(row.precision)),
-                    "recall": percent(_none(row.recall)),
+                    "regime": regime, "set": set_label(tag), "method": baseline.method,
+                    "removed": fmt(outcome.n_removed), "PCR": fmt(outcome.pcr),
+                    "MSE": fmt(outcome.mse, 4), "AUROC": fmt(d.auroc, 3),
+                    "precision": percent(d.precision), "recall": percent(d.recall),
                 })
     return pd.DataFrame(rows)
 
 
-def fidelity_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def fidelity_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        f = result["fidelity"]
-        for variant in ("plain", "proximal"):
+        f = result.fidelity
+        for variant, retraining in (("plain", f.plain), ("proximal", f.proximal)):
             rows.append({
-                "regime": regime, "retraining": variant, "sample": fmt(len(f["rows"])),
-                "iterations": fmt(f["iterations"]),
-                "Pearson": fmt(f[f"pearson_{variant}"], 3),
-                "Spearman": fmt(f[f"spearman_{variant}"], 3),
-                "same sign": percent(f[f"sign_agreement_{variant}"]),
+                "regime": regime, "retraining": variant, "sample": fmt(len(f.rows)),
+                "iterations": fmt(f.iterations),
+                "Pearson": fmt(retraining.pearson, 3),
+                "Spearman": fmt(retraining.spearman, 3),
+                "same sign": percent(retraining.sign_agreement),
             })
     return pd.DataFrame(rows)
 
 
-def selection_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def selection_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        sel = result["alpha_selection"]
-        sweep = result["table_iii"].set_index("alpha")
-        for row in sel["table"].itertuples():
+        sel = result.alpha_selection
+        test_pcr = {row.alpha: row.pcr for row in result.table_iii}
+        for row in sel.table.itertuples():
             rows.append({
                 "regime": regime, "alpha": f"{row.alpha:.2f}",
                 "removed (influence on half the reference set)": fmt(int(row.n_removed)),
                 "validation loss": fmt(row.validation_loss, 5),
-                "chosen": "yes" if row.alpha == sel["alpha"] else "",
-                "test PCR (hindsight)": fmt(sweep.loc[row.alpha, "pcr"], 2),
+                "chosen": "yes" if row.alpha == sel.alpha else "",
+                "test PCR (hindsight)": fmt(test_pcr[row.alpha], 2),
             })
     return pd.DataFrame(rows)
 
 
-def derivation_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
+def derivation_table(results: Results) -> pd.DataFrame:
     rows = []
     for regime, result in results.items():
-        for tag, s in result["sets"].items():
-            d, inf = s["derivation"], s["influence_diagnostics"]
+        for tag, s in result.sets.items():
+            d, inf = s.derivation, s.influence_diagnostics
             rows.append({
-                "regime": regime, "set": set_label(tag), "L-BFGS iterations": fmt(d["iterations"]),
-                "train loss": fmt(d["train_loss"], 4), "|gradient|": sci(d["grad_norm"]),
+                "regime": regime, "set": set_label(tag), "L-BFGS iterations": fmt(d.iterations),
+                "train loss": fmt(d.train_loss, 4), "|gradient|": sci(d.grad_norm),
                 "solver": str(inf.get("solver", "–")),
                 "damping": sci(inf.get("damping")),
                 "solver iterations": fmt(inf.get("solver_iterations")),
@@ -303,70 +307,67 @@ def derivation_table(results: Mapping[str, Mapping]) -> pd.DataFrame:
 
 def formatted_study(frame: pd.DataFrame) -> pd.DataFrame:
     """The detection study's numbers as strings: shares as percentages, PCR to one decimal,
-    seconds whole, other fractions to three decimals."""
+    seconds whole, other fractions to three decimals, undefined values (None, NaN) as '–'."""
     def column(name: str, values: pd.Series) -> list[str]:
         if not pd.api.types.is_numeric_dtype(values):
-            return [str(v) for v in values]
+            # A column of None only (AUROC without misleading demonstrations) is not numeric.
+            return ["–" if v is None else str(v) for v in values]
         if name == "share":
             return [percent(v) for v in values]
         if name.startswith("pcr"):
             return [fmt(v, 1) for v in values]
         if name == "seconds":
             return [fmt(v, 0) for v in values]
-        return [fmt(_none(v), 3) for v in values]
+        return [fmt(v, 3) for v in values]
 
     return pd.DataFrame({name: column(name, frame[name]) for name in frame.columns})
-
-
-def _none(value):
-    return None if value is None or (isinstance(value, float) and math.isnan(value)) else value
 
 
 # ---------------------------------------------------------------------------------------------
 # Sentences computed from the results
 
 
-def comparison_sentences(results: Mapping[str, Mapping]) -> list[str]:
+def comparison_sentences(results: Results) -> list[str]:
     """How each regime's results compare with the shape of the paper's, in numbers."""
     out = []
     for regime, result in results.items():
-        sets = result["sets"]
-        corrupted = [t for t in sets if sets[t]["n_misleading"]]
-        rises = sum(sets[t]["after"]["pcr"] > sets[t]["before"]["pcr"] for t in sets)
-        drops = sum(sets[t]["after"]["mse"] < sets[t]["before"]["mse"] for t in sets)
-        negative_share = {t: sets[t]["negative_misleading"] / sets[t]["n_misleading"]
+        sets = result.sets
+        corrupted = [t for t in sets if sets[t].n_misleading]
+        rises = sum(sets[t].after.pcr > sets[t].before.pcr for t in sets)
+        drops = sum(sets[t].after.mse < sets[t].before.mse for t in sets)
+        negative_share = {t: sets[t].negative_misleading / sets[t].n_misleading
                           for t in corrupted}
-        low = [negative_share[t] for t in corrupted if sets[t]["share"] <= 0.08]
-        high = [negative_share[t] for t in corrupted if sets[t]["share"] > 0.08]
-        sweep = result["table_iii"]
-        best = sweep.loc[sweep["pcr"].idxmax()]
+        low = [negative_share[t] for t in corrupted if sets[t].share <= 0.08]
+        high = [negative_share[t] for t in corrupted if sets[t].share > 0.08]
+        sweep = result.table_iii
+        best = max(sweep, key=lambda row: row.pcr)
         last = corrupted[-1]
-        gain = sets[last]["after"]["pcr"] - sets[last]["before"]["pcr"]
-        below = sum(sets[t]["covariate_shift"]["no_shift"] for t in sets)
+        gain = sets[last].after.pcr - sets[last].before.pcr
+        below = sum(sets[t].covariate_shift.no_shift for t in sets)
         out.append(
             f"{regime}: PCR rises after improvement on {rises} of {len(sets)} training sets and "
             f"MSE drops on {drops} (the paper: all six for both). At {set_label(last)} the gain "
             f"is {gain:+.2f} points (the paper: +{PAPER_PCR_GAIN_32:.2f}). "
             f"{_span(low)} of the misleading demonstrations have negative influence at 2-8 % "
             f"and {_span(high)} at 16-32 % (the paper: all at 2-8 %, some positive at 16-32 %). "
-            f"{set_label(result['table_iii_set'])} has r = {sweep['r_before'].iloc[0]:.3f} (the "
-            f"paper: {PAPER_R_8}); its best alpha is {best['alpha']:.2f} with PCR "
-            f"{best['pcr']:.2f} (the paper: 0.10, 84.09), and no removal gives "
-            f"{sets[result['table_iii_set']]['before']['pcr']:.2f} (the paper: 75.24). "
+            f"{set_label(result.table_iii_set)} has r = {sweep[0].r_before:.3f} (the "
+            f"paper: {PAPER_R_8}); its best alpha is {best.alpha:.2f} with PCR "
+            f"{best.pcr:.2f} (the paper: 0.10, 84.09), and no removal gives "
+            f"{sets[result.table_iii_set].before.pcr:.2f} (the paper: 75.24). "
             f"{below} of {len(sets)} improved sets pass the covariate-shift check "
             f"(the paper: all six)."
         )
     return out
 
 
-def residual_r_sentence(results: Mapping[str, Mapping], detector: str) -> str:
+def residual_r_sentence(results: Results, detector: str) -> str:
     """r of a residual detector: the share of the distance from the outlier tolerance that lies
     beyond it, measured on every training set."""
     parts = []
     for regime, result in results.items():
-        values = ", ".join(f"{set_label(tag)} {s['r']:.2f}" for tag, s in result["sets"].items())
-        clean = result["sets"].get("00")
-        note = (f" (alpha 0.10 removes {clean['after']['n_removed']} of {clean['n_train']} "
+        values = ", ".join(f"{set_label(tag)} {s.r:.2f}" for tag, s in result.sets.items())
+        clean = result.sets.get("00")
+        note = (f" (alpha 0.10 removes {clean.after.n_removed} of {clean.n_train} "
                 "demonstrations of the clean set)") if clean else ""
         parts.append(f"{regime}: {values}{note}")
     return (
@@ -383,15 +384,15 @@ def _span(shares: Sequence[float]) -> str:
     return low if low == high else f"{low}-{high}"
 
 
-def balance_sentence(results: Mapping[str, Mapping]) -> str:
+def balance_sentence(results: Results) -> str:
     """What r measures with the run's detector: for the paper's influence why it sits near 0.5,
     with the measured balance of the influences; for a residual detector its values."""
-    detector = next(iter(results.values()))["detector"]
+    detector = next(iter(results.values())).detector
     if detector != "paper":
         return residual_r_sentence(results, detector)
-    balances = [s["influence_balance"] for r in results.values() for s in r["sets"].values()]
-    clean = {regime: r["sets"]["00"] for regime, r in results.items() if "00" in r["sets"]}
-    removed = "; ".join(f"{regime}: {s['after']['n_removed']} of {s['n_train']}"
+    balances = [s.influence_balance for r in results.values() for s in r.sets.values()]
+    clean = {regime: r.sets["00"] for regime, r in results.items() if "00" in r.sets}
+    removed = "; ".join(f"{regime}: {s.after.n_removed} of {s.n_train}"
                         for regime, s in clean.items())
     return (
         "Why r is near 0.5 here, not the paper's 0.21: at a minimum of the training objective the "
@@ -411,7 +412,7 @@ def balance_sentence(results: Mapping[str, Mapping]) -> str:
 # The page
 
 
-FIGURES: tuple[tuple[str, Callable[[Mapping], Figure], str], ...] = (
+FIGURES: tuple[tuple[str, Callable[[RegimeResult], Figure], str], ...] = (
     ("table3_alpha", lambda r: figures.alpha_figure(r, PAPER_TABLE_III),
      "Table III as a curve: test PCR of the improved set at each alpha, the paper's beside it."),
     ("fig3_influence", figures.influence_figure,
@@ -448,14 +449,14 @@ def figure_name(name: str, regime: str) -> str:
     return f"{name}_{regime}"
 
 
-def build_page(results: Mapping[str, Mapping], meta: Mapping,
+def build_page(results: Results, meta: Mapping,
                detector_table: pd.DataFrame | None = None) -> list[Block]:
-    """The report as blocks. ``meta`` holds the command line, seconds and settings; pictures are
-    referred to by name (``figures/<name>.png``)."""
+    """The report as blocks. ``meta`` holds the command line and seconds; pictures are referred
+    to by name (``figures/<name>.png``)."""
     regimes = list(results)
     any_result = results[regimes[0]]
-    settings = any_result["settings"]
-    sizes = any_result["sizes"]
+    settings = any_result.settings
+    sizes = any_result.sizes
 
     def pictures(name: str, caption: str) -> list[Block]:
         return [Picture(figure_name(name, r), f"{caption} ({r})") for r in regimes]
@@ -465,21 +466,21 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
         Heading("demoscrub reproduce: the paper's experiments on the generated Nao benchmark", 1),
         Paragraph(
             f"Command: {meta['command']}. Regimes: {', '.join(regimes)}; policy "
-            f"{any_result['policy']}; detector {any_result['detector']}; seed "
-            f"{any_result['seed']}; sets of {sizes['train']} training, {sizes['reference']} "
-            f"reference and {sizes['test']} test demonstrations. Ran in "
+            f"{any_result.policy}; detector {any_result.detector}; seed "
+            f"{any_result.seed}; sets of {sizes.train} training, {sizes.reference} "
+            f"reference and {sizes.test} test demonstrations. Ran in "
             f"{meta['seconds']:.0f} s. Every number below was computed by this run; the paper's "
             "numbers (its private data) appear only in columns and sentences marked as the "
             "paper's."
         ),
         Paragraph(
             f"Trainings: each training set's policy is derived from seeded initial weights by "
-            f"full-batch L-BFGS capped at {settings['base_iter']} iterations (no Newton polish). "
+            f"full-batch L-BFGS capped at {settings.base_iter} iterations (no Newton polish). "
             f"Every other training (improved sets, oracles, baselines, the alpha sweep and "
             f"selection) is evaluation-only: it starts from the same set's derived policy and "
-            f"runs {settings['refit_iter']} L-BFGS iterations on the kept demonstrations; a "
+            f"runs {settings.refit_iter} L-BFGS iterations on the kept demonstrations; a "
             f"removal set is trained once however many alphas give it. "
-            + " ".join(f"{r}: {results[r]['trainings']} trainings." for r in regimes)
+            + " ".join(f"{r}: {results[r].trainings} trainings." for r in regimes)
         ),
         Heading("Headline"),
         Table(headline(results), "Test PCR (%) before and after improvement (Algorithm 1, "
@@ -495,8 +496,8 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
     for regime in regimes:
         result = results[regime]
         blocks.append(Table(table_iii(result), f"{regime}: Algorithm 1 on "
-                            f"{set_label(result['table_iii_set'])} at each alpha; r of the set = "
-                            f"{result['table_iii']['r_before'].iloc[0]:.3f} (the paper's: "
+                            f"{set_label(result.table_iii_set)} at each alpha; r of the set = "
+                            f"{result.table_iii[0].r_before:.3f} (the paper's: "
                             f"{PAPER_R_8}). The paper's PCR column is its Table III."))
     blocks += pictures("table3_alpha", captions["table3_alpha"])
     blocks += [
@@ -538,8 +539,8 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
             "Each strategy removes demonstrations from the same training set and is retrained "
             "the same way: random removal of Algorithm 1's count (seeded), removal of the "
             "demonstrations with the highest training loss under the derived policy (same "
-            f"count), removal of every negative one, and a {settings['residual_folds']}-fold "
-            f"cross-validated {settings['residual_neighbours']}-nearest-neighbour residual "
+            f"count), removal of every negative one, and a {settings.residual_folds}-fold "
+            f"cross-validated {settings.residual_neighbours}-nearest-neighbour residual "
             "detector on the policy's input features, folds grouped by episode (same count)."
         ),
         Table(baselines_table(results), "Handling strategies: test PCR and MSE after removal "
@@ -548,9 +549,9 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
         *pictures("baselines", captions["baselines"]),
         Heading("Influence fidelity"),
         Paragraph(
-            f"For {settings['fidelity_size']} demonstrations of the alpha-sweep set (two fifths "
+            f"For {settings.fidelity_size} demonstrations of the alpha-sweep set (two fifths "
             "the most negative, one fifth the most positive, the rest random), the policy is "
-            f"retrained without each, warm started from theta_hat, {settings['fidelity_iter']} "
+            f"retrained without each, warm started from theta_hat, {settings.fidelity_iter} "
             "L-BFGS iterations, and so is a control on the full set; actual = L_ref(without "
             "z_n) - L_ref(control). Plain retraining is what a practitioner would do; proximal "
             "retraining adds the influence solve's damping as a pull towards theta_hat, which is "
@@ -593,8 +594,8 @@ def build_page(results: Mapping[str, Mapping], meta: Mapping,
         Paragraph("Seconds per stage, wall-clock (CPU seconds of the regime's process, which "
                   "show the work when other programs share the cores): " + "; ".join(
                       f"{r}: " + ", ".join(
-                          f"{k} {v:.0f} ({results[r]['cpu_seconds'][k]:.0f})"
-                          for k, v in results[r]["seconds"].items())
+                          f"{k} {v:.0f} ({results[r].cpu_seconds[k]:.0f})"
+                          for k, v in results[r].seconds.items())
                       for r in regimes) + "."),
     ]
     return blocks
@@ -664,48 +665,21 @@ def render_html(blocks: Sequence[Block], images: Mapping[str, bytes]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# results.json
-
-
-def jsonable(value, digits: int = 7):
-    """Results as JSON values: arrays and DataFrames to lists, floats to ``digits`` significant
-    digits (NaN to null), keys to strings."""
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v, digits) for k, v in value.items()}
-    if isinstance(value, pd.DataFrame):
-        return [jsonable(row, digits) for row in value.to_dict(orient="records")]
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist(), digits)
-    if isinstance(value, list | tuple):
-        return [jsonable(v, digits) for v in value]
-    if isinstance(value, bool | np.bool_):
-        return bool(value)
-    if isinstance(value, int | np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        value = float(value)
-        return float(f"{value:.{digits}g}") if math.isfinite(value) else None
-    if value is None or isinstance(value, str):
-        return value
-    return str(value)
-
-
-# ---------------------------------------------------------------------------------------------
 # The shell: files
 
 
-def render_figures(result: Mapping) -> dict[str, bytes]:
+def render_figures(result: RegimeResult) -> dict[str, bytes]:
     """Every figure of one regime's results as PNG bytes, by picture name."""
     images = {}
     for name, draw, _ in FIGURES:
         buffer = io.BytesIO()
         draw(result).savefig(buffer, format="png", dpi=FIGURE_DPI)
-        images[figure_name(name, result["regime"])] = buffer.getvalue()
+        images[figure_name(name, result.regime)] = buffer.getvalue()
     return images
 
 
 def write_report(
-    out_dir: str | Path, results: Mapping[str, Mapping], meta: Mapping,
+    out_dir: str | Path, results: Results, meta: Mapping,
     images: Mapping[str, bytes], detector_table: pd.DataFrame | None = None,
 ) -> list[Path]:
     """Write ``report.md``, ``report.html``, ``results.json`` and ``figures/*.png`` (``images``,
