@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import pytest
 from click.testing import CliRunner
@@ -31,8 +32,8 @@ def test_report_explains_r_for_the_detector_it_ran(quick_run):
     out, _ = quick_run
     results = json.loads((out / "results.json").read_text())["regimes"]["iid"]
     report = (out / "report.md").read_text()
-    assert results["detector"] == "cv-residual"
-    assert "r with the cv-residual detector" in report
+    assert results["detector"] == "auto"
+    assert "r with the auto detector" in report
     assert "Why r is near 0.5" not in report  # the paper detector's explanation
     clean_r = results["sets"]["00"]["r"]
     assert f"Z_tr (clean) {clean_r:.2f}" in report
@@ -51,9 +52,9 @@ def test_headline_table_is_printed_without_json(tmp_path, monkeypatch):
     # The printed table is the headline of the results, whatever produced them.
     from demoscrub import report
 
-    fake = {"iid": {"sets": {}, "alpha_selection": {
-        "alpha": 0.1, "best_alphas": [0.05], "test_pcr_chosen": 80.0, "test_pcr_best": 81.0,
-        "test_pcr_paper_alpha": 80.0}, "table_iii_set": "08"}}
+    choice = SimpleNamespace(alpha=0.1, best_alphas=[0.05], test_pcr_chosen=80.0,
+                             test_pcr_best=81.0, test_pcr_paper_alpha=80.0)
+    fake = {"iid": SimpleNamespace(sets={}, alpha_selection=choice, table_iii_set="08")}
     monkeypatch.setattr(report, "reproduce", lambda *args, **kwargs: fake)
     result = CliRunner().invoke(reproduce, ["--out", str(tmp_path), "--quiet"])
     assert result.exit_code == 0

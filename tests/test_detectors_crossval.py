@@ -13,7 +13,7 @@ from demoscrub.detectors.crossval import CrossvalOptions, cv_residual, fold_assi
 from demoscrub.detectors.refit import refit_residual, trimmed_rows
 from demoscrub.detectors.residual import outlier_tolerance
 from demoscrub.errors import DemoscrubError
-from demoscrub.experiments.detection import detection_quality
+from demoscrub.metrics import detection_quality
 from demoscrub.pipeline import fit_policy
 
 
@@ -64,10 +64,10 @@ def test_finds_what_a_memorising_policy_fits():
     train, ref, bad = make_sets(n_train=200, n_ref=80, bad_frac=0.1, seed=2)
     misleading = np.isin(np.arange(len(train)), bad)
     policy, _ = fit_policy(train, "mlp")
-    in_sample = detection_quality(refit_residual(policy, train, ref).score, misleading)
-    held_out = detection_quality(cv_residual(policy, train, ref).score, misleading)
-    assert held_out["auroc"] >= 0.97
-    assert held_out["auroc"] > in_sample["auroc"] + 0.03
+    in_sample = detection_quality(-refit_residual(policy, train, ref).score, misleading)
+    held_out = detection_quality(-cv_residual(policy, train, ref).score, misleading)
+    assert held_out.auroc >= 0.97
+    assert held_out.auroc > in_sample.auroc + 0.03
 
 
 def test_deterministic_and_the_policy_is_left_unchanged():

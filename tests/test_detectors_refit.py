@@ -9,7 +9,7 @@ from test_detectors_residual import least_squares_losses
 
 from demoscrub.detectors.refit import RefitOptions, refit_residual, trimmed_rows
 from demoscrub.detectors.residual import outlier_tolerance, residual
-from demoscrub.experiments.detection import detection_quality
+from demoscrub.metrics import detection_quality
 from demoscrub.pipeline import fit_policy
 
 
@@ -42,8 +42,8 @@ def test_refit_finds_more_when_the_policy_is_misled():
     train, ref, bad = make_sets(n_train=400, bad_frac=0.3, seed=4)
     misleading = np.isin(np.arange(len(train)), bad)
     policy, _ = fit_policy(train, "linear")
-    before = detection_quality(residual(policy, train, ref).score, misleading)["auroc"]
-    after = detection_quality(refit_residual(policy, train, ref).score, misleading)["auroc"]
+    before = detection_quality(-residual(policy, train, ref).score, misleading).auroc
+    after = detection_quality(-refit_residual(policy, train, ref).score, misleading).auroc
     assert after > before
     assert after >= 0.95
 

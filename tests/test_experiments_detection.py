@@ -6,22 +6,11 @@ import numpy as np
 import pytest
 
 from demoscrub.experiments.detection import (
-    detection_quality,
     detector_table,
     influence_explanation,
     leave_one_out_sample,
     synthetic_table,
 )
-
-
-def test_detection_quality_of_perfect_and_reversed_scores():
-    misleading = np.array([1, 0, 0, 1, 0])
-    perfect = np.array([-3.0, 1.0, 2.0, -1.0, 0.5])
-    assert detection_quality(perfect, misleading) == {"auroc": 1.0, "average_precision": 1.0}
-    reversed_ = detection_quality(-perfect, misleading)
-    assert reversed_["auroc"] == 0.0
-    # Precision at the two misleading rows, ranked 4th and 5th: (1/4 + 2/5) / 2.
-    assert reversed_["average_precision"] == pytest.approx(0.325)
 
 
 def test_leave_one_out_sample_is_half_misleading_distinct_and_seeded():
@@ -38,7 +27,9 @@ def table():
 
 
 def test_table_has_a_row_per_detector_with_consistent_counts(table):
-    assert list(table["detector"]) == ["paper", "residual", "refit-residual", "cv-residual"]
+    assert list(table["detector"]) == [
+        "paper", "residual", "refit-residual", "cv-residual", "cv-combined", "auto"
+    ]
     assert (table["misleading_removed"] <= table["n_removed"]).all()
     assert (table["misleading_removed"] <= table["n_misleading"]).all()
     assert (table["n_misleading"] == round(0.32 * 720)).all()
@@ -62,7 +53,7 @@ def test_clean_training_set_has_no_oracle_to_beat():
                            policy="linear")
     row = table.iloc[0]
     assert row["n_misleading"] == 0 and row["misleading_removed"] == 0
-    assert np.isnan(row["auroc"]) and row["pcr_oracle"] == row["pcr_before"]
+    assert row["auroc"] is None and row["pcr_oracle"] == row["pcr_before"]
 
 
 def test_unknown_detector_is_refused():

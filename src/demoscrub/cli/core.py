@@ -448,10 +448,11 @@ def score_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
 )
 @click.option(
     "--alpha",
-    default=0.10,
-    show_default=True,
+    default=None,
     type=Finite(0, 1),
-    help="Threshold of the negative proportion r of the scores (Algorithm 1, eq. 12).",
+    help="Threshold of the negative proportion r of the scores (Algorithm 1, eq. 12). Default: "
+    "with --detector auto the alpha chosen on the held-out part of the reference set, else "
+    "0.10 (the paper's).",
 )
 @click.option(
     "--strategy",
@@ -628,7 +629,7 @@ def clean(
     summary = {
         "written": written,
         "strategy": strategy,
-        "alpha": alpha,
+        "alpha": outcome.alpha,
         "detector": detector,
         "r_before": h.r_before,
         "r_after": h.r_after,
@@ -641,14 +642,32 @@ def clean(
         summary,
         as_json,
         [
-            f"{detector} scores: negative proportion r = {h.r_before:.4f} before, "
-            f"{h.r_after:.4f} after (alpha = {alpha})",
+            *_choice_lines(outcome.scores.diagnostics),
+            f"{outcome.scores.diagnostics.get('chosen', detector)} scores: negative proportion "
+            f"r = {h.r_before:.4f} before, {h.r_after:.4f} after (alpha = {outcome.alpha:g})",
             f"removed {len(h.removed)} of {h.n_total} {unit} ({n_removed_rows} rows); "
             f"kept {int(outcome.kept_rows.sum())}",
             *(f"wrote {w}" for w in written),
         ],
     )
     _warn(outcome.scores.diagnostics)
+
+
+def _choice_lines(d: dict) -> list[str]:
+    """What --detector auto chose and the held-out reference numbers behind the choice."""
+    if "chosen" not in d:
+        return []
+    best = min(d["candidates"], key=lambda c: c["validation_loss"])
+    none = next(c for c in d["candidates"] if c["detector"] == "none")
+    lines = [
+        f"auto: chose {d['chosen']} at alpha {d['alpha']:g} ({d['n_removed_chosen']} rows) on "
+        f"{d['n_validation']} held-out reference demonstrations, {d['refits']} re-fits in "
+        f"{d['seconds']['total']:.1f} s",
+        f"  validation loss: removing nothing {none['validation_loss']:.6g}, best "
+        f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
+        f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
+    ]
+    return lines
 
 
 def removal_log(data: DemoSet, outcome) -> pd.DataFrame:

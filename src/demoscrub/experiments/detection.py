@@ -34,7 +34,8 @@ from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
 ALPHA = 0.10
-STUDY_DETECTORS = tuple(DETECTORS)
+#: Every detector but the pooled ones alone (they judge whole episodes; cv-combined holds them).
+STUDY_DETECTORS = tuple(name for name in DETECTORS if name != "cv-episode")
 #: Gradient tolerance of the leave-one-out retrainings: one demonstration of thousands changes
 #: the reference loss by 1e-6 to 1e-4, so the minimum must be found far more precisely.
 LOO_GRAD_TOL = 1e-10
@@ -95,7 +96,8 @@ def share_rows(
         start = time.perf_counter()
         result = detect(name, base, train, bench.reference, seed=seed, quiet=True)
         seconds = time.perf_counter() - start
-        handling = algorithm1(result.score, alpha)
+        # The auto detector chose its alpha on the held-out reference set.
+        handling = algorithm1(result.score, result.diagnostics.get("alpha", alpha))
         after = base
         if len(handling.removed):
             after, _ = fit_policy(train.subset(handling.kept), policy, seed=seed)

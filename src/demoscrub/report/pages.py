@@ -370,8 +370,11 @@ def residual_r_sentence(results: Results, detector: str) -> str:
         note = (f" (alpha 0.10 removes {clean.after.n_removed} of {clean.n_train} "
                 "demonstrations of the clean set)") if clean else ""
         parts.append(f"{regime}: {values}{note}")
+    chosen = (" (the residual candidate it chose on a held-out half of the reference set)"
+              if detector == "auto" else "")
     return (
-        f"r with the {detector} detector: its scores are tau - L(z_n), the outlier tolerance tau "
+        f"r with the {detector} detector{chosen}: its scores are tau - L(z_n), the outlier "
+        "tolerance tau "
         "minus the demonstration's loss, so r is the share of the total distance from tau that "
         "lies beyond it (docs/detectors.md). Correct demonstrations with Gaussian errors give r "
         "near 0.01, so a clean set is kept nearly whole at alpha 0.10; every misleading "
