@@ -65,7 +65,7 @@ def test_default_detector_ranks_the_misleading_first(files):
     result = run("influence", d / "train.csv", d / "ref.csv", "--policy", "mlp",
                  "--out", d / "scores.csv", "-q", "--json")
     assert result.exit_code == 0, result.output
-    assert json.loads(result.output)["detector"] == "cv-residual"
+    assert json.loads(result.output)["detector"] == "auto"
     # 20 misleading of 200, an MLP that can memorise them: the paper's influence ranks 12 of them
     # among the 20 worst, the in-sample refit-residual 10.
     worst = pd.read_csv(d / "scores.csv").nsmallest(len(bad), "score")["row"]
@@ -103,7 +103,7 @@ def test_clean_removes_the_misleading_and_leaves_the_input_alone(files):
     )
     assert result.exit_code == 0, result.output
     summary = json.loads(result.output)
-    assert summary["r_after"] <= 0.10 < summary["r_before"]
+    assert summary["r_after"] <= summary["alpha"] < summary["r_before"]
     improved = read_demoset(d / "improved.parquet")
     removed = pd.read_csv(d / "removed.csv")
     assert len(improved) + len(removed) == 200

@@ -58,10 +58,12 @@ def test_only_the_cross_validation_depends_on_the_seed(misled):
     """The seed deals the folds; the other detectors make no random choice (the paper's takes
     no seed)."""
     policy, train, ref, _ = misled
-    for name in [n for n in DETECTORS if n != "paper"]:
+    # auto's seeds split the reference set; test_detectors_select checks it is reproducible.
+    for name in [n for n in DETECTORS if n not in ("paper", "auto")]:
         one = detect(name, policy, train, ref, seed=0).score
         two = detect(name, policy, train, ref, seed=7).score
-        assert np.array_equal(one, two) == (name != "cv-residual"), name
+        seeded = {"cv-residual", "cv-episode", "cv-combined"}
+        assert np.array_equal(one, two) == (name not in seeded), name
 
 
 def test_paper_r_is_one_half_at_an_unregularised_minimum(misled):

@@ -4,12 +4,10 @@ reference set, and removes as little as that evidence allows."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from conftest import make_sets
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.select import auto, choose, split_reference
-from demoscrub.errors import DemoscrubError
 from demoscrub.pipeline import clean, fit_policy
 
 
@@ -86,8 +84,19 @@ def test_the_choice_is_reproducible_and_reported():
     assert any(c["detector"] == "none" for c in d["candidates"])
 
 
-def test_too_small_a_reference_set_is_refused_with_advice():
+def test_too_small_a_reference_set_falls_back_to_cv_residual_with_a_warning():
+    from demoscrub.detectors.crossval import cv_residual
+
     train, ref, _ = make_sets(n_train=100, n_ref=12, seed=8)
     policy, _ = fit_policy(train, "linear")
-    with pytest.raises(DemoscrubError, match="too few.*--detector"):
-        auto(policy, train, ref)
+    scores = auto(policy, train, ref, seed=1)
+    np.testing.assert_array_equal(scores.score, cv_residual(policy, train, ref, seed=1).score)
+    assert scores.diagnostics["alpha"] == 0.10
+    assert "too few" in scores.diagnostics["warnings"][0]
+
+
+def test_a_reference_set_of_one_episode_is_split_by_rows():
+    _, ref, _ = make_sets(n_train=50, n_ref=40, seed=9)
+    one = DemoSet(ref.states, ref.actions, episodes=np.zeros(len(ref), dtype=int))
+    anchor, validation = split_reference(one, 0.5, seed=0)
+    assert len(anchor) == len(validation) == 20

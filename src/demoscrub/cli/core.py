@@ -655,8 +655,8 @@ def clean(
 
 def _choice_lines(d: dict) -> list[str]:
     """What --detector auto chose and the held-out reference numbers behind the choice."""
-    if "chosen" not in d:
-        return []
+    if "candidates" not in d:
+        return []  # nothing was chosen: the fallback's warning says why
     best = min(d["candidates"], key=lambda c: c["validation_loss"])
     none = next(c for c in d["candidates"] if c["detector"] == "none")
     lines = [

@@ -33,6 +33,7 @@ from demoscrub.detectors.crossval import (
     DEFAULT_FOLDS,
     FOLD_MAX_ITER,
     CrossvalOptions,
+    cv_residual,
     fold_assignment,
     held_out_losses,
 )
@@ -50,6 +51,8 @@ CANDIDATES = ("residual", "refit-residual", "cv-residual", "cv-episode", "cv-com
 POOLED = ("cv-episode", "cv-combined")
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
+#: The paper's alpha, used when there is too little reference data to choose one.
+PAPER_ALPHA = 0.10
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,9 @@ def split_reference(reference: DemoSet, share: float, seed: int) -> tuple[DemoSe
     """(anchor, validation): ``share`` of the reference set's episodes (rows without episodes)
     held out, dealt with a seeded random order."""
     folds = max(2, round(1 / share))
+    if reference.episodes is not None and len(np.unique(reference.episodes)) < folds:
+        reference = reference.subset(np.arange(len(reference)))
+        reference.episodes = None  # too few episodes to hold whole ones out: split the rows
     fold = fold_assignment(reference, folds, seed)
     validation = fold == 0
     return reference.subset(~validation), reference.subset(validation)
@@ -163,17 +169,29 @@ def auto(
     quiet: bool = True,
 ) -> Scores:
     """The chosen candidate's scores; ``diagnostics["alpha"]`` is the chosen alpha and
-    ``diagnostics["candidates"]`` every proposal's validation loss (module docstring)."""
+    ``diagnostics["candidates"]`` every proposal's validation loss (module docstring). With fewer
+    than 2 x :data:`MIN_VALIDATION` reference demonstrations there is nothing to choose on:
+    ``cv-residual`` at the paper's alpha, with a warning."""
     options = options or AutoOptions()
     reference = train.check_compatible(reference)
     start = time.perf_counter()
     anchor, validation = split_reference(reference, options.validation_share, seed)
     if len(validation) < MIN_VALIDATION or len(anchor) < MIN_VALIDATION:
-        raise DemoscrubError(
-            f"{reference.source}: {len(reference)} reference demonstrations are too few to hold "
-            f"out {MIN_VALIDATION} for choosing the detector; choose one with --detector "
-            "(e.g. cv-residual)"
+        fallback = cv_residual(
+            policy, train, reference,
+            CrossvalOptions(folds=options.folds, batch_size=options.batch_size),
+            seed=seed, quiet=quiet,
         )
+        fallback.diagnostics |= {
+            "chosen": "cv-residual",
+            "alpha": PAPER_ALPHA,
+            "warnings": [
+                f"{len(reference)} reference demonstrations are too few to hold out "
+                f"{MIN_VALIDATION} for choosing the detector: used cv-residual at alpha "
+                f"{PAPER_ALPHA} (give more, or choose with --detector and --alpha)"
+            ],
+        }
+        return fallback
     scores = candidate_scores(policy, train, anchor, options, seed, quiet)
     labels = train.labels(options.group_by) if options.group_by else None
     proposals: dict[tuple, list[tuple[str, float]]] = {}
