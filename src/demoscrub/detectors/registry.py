@@ -9,6 +9,8 @@ the reference set (:mod:`demoscrub.detectors.refit`).
 and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
 ``cv-episode`` and ``cv-combined``: the held-out losses pooled over each episode, alone or with the
 row's own (:mod:`demoscrub.detectors.pooled`).
+``kinematic``: for the Nao imitation layout, how far the recorded angles' forward kinematics,
+seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
 ``auto`` (the default): the candidate and the alpha whose removal gives the lowest loss on a
 held-out part of the reference set, removing as little as that evidence allows
 (:mod:`demoscrub.detectors.select`). docs/detectors.md compares them.
@@ -21,6 +23,7 @@ from typing import Any
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Detector, Scores
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
+from demoscrub.detectors.kinematic import KinematicOptions, kinematic
 from demoscrub.detectors.paper import PaperOptions, paper
 from demoscrub.detectors.pooled import cv_combined, cv_episode
 from demoscrub.detectors.refit import RefitOptions, refit_residual
@@ -38,6 +41,7 @@ DETECTORS: dict[str, Detector] = {
         Detector("cv-residual", cv_residual, CrossvalOptions, "held-out loss by episode folds"),
         Detector("cv-episode", cv_episode, CrossvalOptions, "held-out loss pooled per episode"),
         Detector("cv-combined", cv_combined, CrossvalOptions, "row or episode beyond tolerance"),
+        Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
         Detector("auto", auto, AutoOptions, "chosen on a held-out part of the reference set"),
     )
 }

@@ -7,8 +7,10 @@ nothing fitted to any benchmark:
    which the detectors use as their reference, and a validation part, which nothing is fitted to.
 2. One cross-validation against the anchor part (:mod:`demoscrub.detectors.crossval`) gives every
    candidate's scores: the in-sample ``residual``, the trimmed re-fit's ``refit-residual``, the
-   held-out ``cv-residual``, and, with episodes, the pooled ``cv-episode`` and ``cv-combined``
-   (:mod:`demoscrub.detectors.pooled`).
+   held-out ``cv-residual``, with episodes the pooled ``cv-episode`` and ``cv-combined``
+   (:mod:`demoscrub.detectors.pooled`), and for the Nao imitation layout the policy-free
+   ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
+   and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance.
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
@@ -37,6 +39,7 @@ from demoscrub.detectors.crossval import (
     fold_assignment,
     held_out_losses,
 )
+from demoscrub.detectors.kinematic import applies, kinematic_scores
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance, residual_scores
 from demoscrub.errors import DemoscrubError
@@ -46,9 +49,10 @@ from demoscrub.policies.fit import policy_l2
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
-CANDIDATES = ("residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined")
-#: Candidates that pool the rows of an episode, offered only when the set has episodes.
-POOLED = ("cv-episode", "cv-combined")
+CANDIDATES = (
+    "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
+    "kinematic+cv",
+)
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
@@ -121,7 +125,8 @@ def candidate_scores(
         policy, train, anchor, CrossvalOptions(folds=options.folds, batch_size=options.batch_size),
         seed=seed, quiet=quiet,
     )
-    row = outlier_tolerance(held.losses[held.kept], train.action_dim) - held.losses
+    row_tolerance = outlier_tolerance(held.losses[held.kept], train.action_dim)
+    row = row_tolerance - held.losses
     scores = {
         "residual": residual_scores(policy.module, train, batch_size=options.batch_size)[0],
         "refit-residual": held.refit_scores,
@@ -132,6 +137,12 @@ def candidate_scores(
         pooled, _ = episode_scores(held.losses, train.episodes)
         scores["cv-episode"] = pooled
         scores["cv-combined"] = np.minimum(row, pooled)
+    if applies(train):
+        kinematic, tolerance = kinematic_scores(train.states, train.actions)
+        scores["kinematic"] = kinematic
+        # Either the angles cannot explain the key joints or the policy cannot predict them:
+        # both as the share of their own tolerance, so that neither's units decide.
+        scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
     return {name: scores[name] for name in options.candidates if name in scores}
 
 

@@ -1,0 +1,180 @@
+"""Kinematic consistency (the Nao imitation task): do the recorded angles explain the key joints?
+
+A demonstration pairs 2D key joints of a performer with the 8 arm angles a human recorded for
+them. The robot imitates anatomically, so the angles' limb directions (the Nao's forward
+kinematics) must be the performer's, seen by some camera. With the camera unknown, fit it: a
+weak-perspective camera (a rotation, a translation) and the performer's three lengths (half the
+shoulder width, upper arm, forearm, in pixels), 8 numbers for the 12 coordinates of the shoulders,
+elbows and wrists, by batched Levenberg-Marquardt from a camera facing the performer. What no such
+camera and body can explain is the misfit:
+
+    e_n = RMS residual / half shoulder width,   score_n = tau_k - e_n^2
+
+with tau_k the chi-square outlier tolerance (:mod:`demoscrub.detectors.residual`) of e^2 with the
+fit's 4 residual degrees of freedom. It needs no policy: wrong or mirrored actions, an offset on a
+joint, a careless operator, and pose-estimator errors in the state (left/right swaps, a joint
+snapped to the other arm) all break the agreement; a lag of a few frames of a slow motion does not.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.func import jacfwd, vmap
+
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.base import Scores, positive
+from demoscrub.detectors.residual import outlier_tolerance
+from demoscrub.errors import DemoscrubError
+from demoscrub.nao.kinematics import forward_kinematics
+from demoscrub.policies.io import TrainedPolicy
+from demoscrub.policies.nao_imitation import ACTION_NAMES, STATE_NAMES
+
+#: Coordinates observed minus camera and body numbers fitted.
+RESIDUAL_DOF = 12 - 8
+#: Image axes (right, down) and depth in the performer's frame (x towards the camera, y to the
+#: performer's left, z up) for a camera facing the performer: the performer's left is on the right.
+FACING = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]], dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class KinematicOptions:
+    """``iterations`` of Levenberg-Marquardt per demonstration."""
+
+    iterations: int = 40
+
+    def __post_init__(self) -> None:
+        positive("iterations", self.iterations)
+
+
+def applies(train: DemoSet) -> bool:
+    """Whether the set has the Nao imitation layout (key joints -> the 8 arm angles)."""
+    return tuple(train.state_names) == STATE_NAMES and tuple(train.action_names) == ACTION_NAMES
+
+
+def limb_directions(angles: np.ndarray) -> np.ndarray:
+    """Unit upper-arm and forearm directions [N, 4, 3] (left upper, left fore, right upper,
+    right fore) of the Nao poses ``angles`` [N, 8]."""
+    points = forward_kinematics(angles)  # rows LShoulder, LElbow, LWrist, RShoulder, ...
+    limbs = np.stack([points[:, 1] - points[:, 0], points[:, 2] - points[:, 1],
+                      points[:, 4] - points[:, 3], points[:, 5] - points[:, 4]], axis=1)
+    return limbs / np.linalg.norm(limbs, axis=-1, keepdims=True)
+
+
+def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
+    angle = torch.sqrt((axis_angle**2).sum() + 1e-24)
+    k = axis_angle / angle
+    cross = torch.stack([
+        torch.stack([torch.zeros(()), -k[2], k[1]]),
+        torch.stack([k[2], torch.zeros(()), -k[0]]),
+        torch.stack([-k[1], k[0], torch.zeros(())]),
+    ]).to(axis_angle.dtype)
+    return torch.eye(3, dtype=axis_angle.dtype) + torch.sin(angle) * cross + (
+        1 - torch.cos(angle)
+    ) * cross @ cross
+
+
+def _project(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
+    """The 12 state coordinates (LShoulder, RShoulder, LElbow, RElbow, LWrist, RWrist; x, y) of
+    one performer with lengths exp(params[5:8]) seen by camera (params[:3], params[3:5])."""
+    rotation = (FACING @ _rotation(params[:3]).T)[:2]
+    half, upper, fore = torch.exp(params[5:8])
+    offset = torch.stack([torch.zeros(()), half, torch.zeros(())]).to(params.dtype)
+    left_shoulder, right_shoulder = offset, -offset
+    left_elbow = left_shoulder + upper * limbs[0]
+    left_wrist = left_elbow + fore * limbs[1]
+    right_elbow = right_shoulder + upper * limbs[2]
+    right_wrist = right_elbow + fore * limbs[3]
+    points = torch.stack([left_shoulder, right_shoulder, left_elbow, right_elbow, left_wrist,
+                          right_wrist])
+    return (points @ rotation.T + params[3:5]).reshape(-1)
+
+
+def _fit(params, limbs, observed, iterations):
+    """Batched Levenberg-Marquardt from ``params``; returns the final squared residual norms."""
+    residual = vmap(lambda p, limb, obs: _project(p, limb) - obs)
+    jacobian = vmap(jacfwd(_project), in_dims=(0, 0))
+    damping = torch.full((len(observed),), 1e-3, dtype=torch.float64)
+    current = residual(params, limbs, observed)
+    cost = (current**2).sum(1)
+    eye = torch.eye(8, dtype=torch.float64)
+    for _ in range(iterations):
+        jac = jacobian(params, limbs)
+        normal = jac.transpose(1, 2) @ jac
+        scaled = normal + damping[:, None, None] * (
+            torch.diagonal(normal, dim1=1, dim2=2)[:, :, None] * eye + 1e-9 * eye
+        )
+        step = torch.linalg.solve(scaled, -(jac.transpose(1, 2) @ current[:, :, None]))[..., 0]
+        candidate = params + step
+        new = residual(candidate, limbs, observed)
+        new_cost = (new**2).sum(1)
+        better = new_cost < cost
+        params = torch.where(better[:, None], candidate, params)
+        current = torch.where(better[:, None], new, current)
+        cost = torch.where(better, new_cost, cost)
+        damping = torch.where(better, damping / 3, damping * 4).clamp(1e-9, 1e9)
+    return cost
+
+
+#: Starting turns of the camera about the vertical axis (rad): the fit keeps the best of them.
+STARTS = (0.0, -0.5, 0.5)
+
+
+def misfit(states: np.ndarray, angles: np.ndarray, iterations: int = 40) -> np.ndarray:
+    """e_n (module docstring) for key joints ``states`` [N, 12] and angles [N, 8]."""
+    observed = torch.as_tensor(states, dtype=torch.float64)
+    limbs = torch.as_tensor(limb_directions(angles), dtype=torch.float64)
+    joints = observed.reshape(-1, 6, 2)
+    centre = (joints[:, 0] + joints[:, 1]) / 2
+    half = (joints[:, 0] - joints[:, 1]).norm(dim=-1).clamp_min(1.0) / 2
+    upper = ((joints[:, 2] - joints[:, 0]).norm(dim=-1)
+             + (joints[:, 3] - joints[:, 1]).norm(dim=-1)).clamp_min(2.0) / 2
+    fore = ((joints[:, 4] - joints[:, 2]).norm(dim=-1)
+            + (joints[:, 5] - joints[:, 3]).norm(dim=-1)).clamp_min(2.0) / 2
+    lengths = torch.stack([half.log(), upper.log(), fore.log()], dim=1)
+    best = None
+    for turn in STARTS:
+        axis = torch.zeros(len(observed), 3, dtype=torch.float64)
+        axis[:, 2] = turn
+        cost = _fit(torch.cat([axis, centre, lengths], dim=1), limbs, observed, iterations)
+        best = cost if best is None else torch.minimum(best, cost)
+    # Relative to the shoulders as seen, which no fit can shrink.
+    return (torch.sqrt(best / 12) / half).numpy()
+
+
+def kinematic_scores(states: np.ndarray, actions: np.ndarray, iterations: int = 40):
+    """(tau_k - e_n^2 for every demonstration, tau_k)."""
+    squared = misfit(states, actions, iterations) ** 2
+    tolerance = outlier_tolerance(squared, RESIDUAL_DOF)
+    return tolerance - squared, tolerance
+
+
+def kinematic(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    options: KinematicOptions | None = None,
+    *,
+    seed: int = 0,
+    quiet: bool = True,
+) -> Scores:
+    """tau_k - e_n^2 (module docstring). The policy and the reference set are not used; the
+    score makes no random choice."""
+    options = options or KinematicOptions()
+    if not applies(train):
+        raise DemoscrubError(
+            f"{train.source}: --detector kinematic needs the Nao imitation layout (states "
+            f"{', '.join(STATE_NAMES[:2])}, ...; actions {', '.join(ACTION_NAMES[:2])}, ...)"
+        )
+    start = time.perf_counter()
+    scores, tolerance = kinematic_scores(train.states, train.actions, options.iterations)
+    diagnostics = {
+        "tolerance": tolerance,
+        "n_negative": int((scores < 0).sum()),
+        "n_train": len(train),
+        "seconds": {"total": time.perf_counter() - start},
+    }
+    return Scores(scores, diagnostics)
