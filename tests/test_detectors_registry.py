@@ -19,9 +19,13 @@ def misled():
     return policy, train, ref, np.isin(np.arange(len(train)), bad)
 
 
-@pytest.mark.parametrize("name", [n for n in DETECTORS if n != "cv-episode"])
+#: Detectors of any layout that judge single rows (cv-episode judges whole episodes,
+#: tests/test_detectors_pooled; kinematic needs the Nao layout, tests/test_detectors_kinematic).
+GENERIC = [n for n in DETECTORS if n not in ("cv-episode", "kinematic")]
+
+
+@pytest.mark.parametrize("name", GENERIC)
 def test_bad_demonstrations_score_negative_and_good_ones_positive(misled, name):
-    """Single misleading rows; cv-episode judges whole episodes (tests/test_detectors_pooled)."""
     policy, train, ref, misleading = misled
     result = detect(name, policy, train, ref, batch_size=64)
     assert result.score.shape == (len(train),)
@@ -33,6 +37,7 @@ def test_bad_demonstrations_score_negative_and_good_ones_positive(misled, name):
 
 @pytest.mark.parametrize("name", [n for n in DETECTORS if n != "paper"])
 def test_an_option_a_detector_does_not_have_is_refused_not_dropped(misled, name):
+    """Refused before any work, whatever the layout."""
     policy, train, ref, _ = misled
     with pytest.raises(DemoscrubError, match=f"detector '{name}' has no option 'damping'"):
         detect(name, policy, train, ref, damping=1e-3)
@@ -59,7 +64,7 @@ def test_only_the_cross_validation_depends_on_the_seed(misled):
     no seed)."""
     policy, train, ref, _ = misled
     # auto's seeds split the reference set; test_detectors_select checks it is reproducible.
-    for name in [n for n in DETECTORS if n not in ("paper", "auto")]:
+    for name in [n for n in GENERIC if n not in ("paper", "auto")]:
         one = detect(name, policy, train, ref, seed=0).score
         two = detect(name, policy, train, ref, seed=7).score
         seeded = {"cv-residual", "cv-episode", "cv-combined"}
