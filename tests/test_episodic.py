@@ -146,8 +146,8 @@ def test_episode_table_sums_ranks_and_removal():
     table = episode_table(episodes, influence, removed)
     assert table["episode"].tolist() == ["b", "a", "c"]  # order of first appearance
     assert table["n_steps"].tolist() == [2, 1, 3]
-    np.testing.assert_allclose(table["influence"], [-3.0, 0.5, 2.5])
-    np.testing.assert_allclose(table["mean_influence"], [-1.5, 0.5, 2.5 / 3])
+    np.testing.assert_allclose(table["score"], [-3.0, 0.5, 2.5])
+    np.testing.assert_allclose(table["mean_score"], [-1.5, 0.5, 2.5 / 3])
     assert table["n_removed"].tolist() == [2, 0, 1]
     assert table["removed"].tolist() == [True, False, False]  # removed only when all steps are
     assert table["rank"].tolist() == [1, 2, 3]

@@ -273,7 +273,7 @@ def detector_option(f):
     "--out",
     required=True,
     type=Output(suffixes=(".csv",)),
-    help="CSV of scores: row, id, episode, influence (the detector's signed score; the "
+    help="CSV of scores: row, id, episode, score (the detector's signed score; the "
     "influence itself with --detector paper), negative.",
 )
 @click.option(
@@ -444,7 +444,7 @@ def score_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
     "--removed",
     "removed_path",
     type=Output(suffixes=(".csv",)),
-    help="Removal log CSV: order, row, id, influence.",
+    help="Removal log CSV: order, row, id, score (and episode, episode_score by episode).",
 )
 @click.option(
     "--alpha",

@@ -120,7 +120,7 @@ def read_episodic(
 
 
 def episode_table(
-    episodes: np.ndarray, influence: np.ndarray, removed_mask: np.ndarray
+    episodes: np.ndarray, scores: np.ndarray, removed_mask: np.ndarray
 ) -> pd.DataFrame:
     """Per-episode results from per-step ones, episodes in order of first appearance.
 
@@ -128,40 +128,37 @@ def episode_table(
     ----------
     episodes
         Episode label of every step [N].
-    influence
-        Influence of every step on the reference loss [N]; an episode's influence is their sum.
+    scores
+        The detector's signed score of every step [N] (the influence with ``paper``); an
+        episode's score is their sum.
     removed_mask
         Whether every step was removed [N]; an episode counts as removed when all its steps are.
 
     Returns
     -------
-    DataFrame with columns ``episode, n_steps, influence, mean_influence, n_removed, removed,
-    rank``; rank 1 is the most negative (most harmful) episode.
+    DataFrame with columns ``episode, n_steps, score, mean_score, n_removed, removed, rank``;
+    rank 1 is the most negative (most harmful) episode.
     """
     episodes = np.asarray(episodes)
-    influence = np.asarray(influence, dtype=np.float64)
+    scores = np.asarray(scores, dtype=np.float64)
     removed_mask = np.asarray(removed_mask, dtype=bool)
-    if not len(episodes) == len(influence) == len(removed_mask):
+    if not len(episodes) == len(scores) == len(removed_mask):
         raise DemoscrubError(
-            f"episodes, influence and removed_mask have {len(episodes)}, {len(influence)} and "
+            f"episodes, scores and removed_mask have {len(episodes)}, {len(scores)} and "
             f"{len(removed_mask)} entries; they must have one per step"
         )
-    labels, first, group = np.unique(episodes, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    position = np.empty_like(order)
-    position[order] = np.arange(len(order))
-    group = position[group]
+    group, labels = pd.factorize(episodes)
     n_steps = np.bincount(group, minlength=len(labels))
-    total = np.bincount(group, weights=influence, minlength=len(labels))
+    total = np.bincount(group, weights=scores, minlength=len(labels))
     n_removed = np.bincount(group, weights=removed_mask, minlength=len(labels)).astype(np.int64)
     rank = np.empty(len(labels), dtype=np.int64)
     rank[np.argsort(total, kind="stable")] = np.arange(1, len(labels) + 1)
     return pd.DataFrame(
         {
-            "episode": labels[order],
+            "episode": np.asarray(labels),
             "n_steps": n_steps,
-            "influence": total,
-            "mean_influence": total / n_steps,
+            "score": total,
+            "mean_score": total / n_steps,
             "n_removed": n_removed,
             "removed": n_removed == n_steps,
             "rank": rank,
@@ -170,20 +167,20 @@ def episode_table(
 
 
 def plot_episode_influence(table: pd.DataFrame, path: str | os.PathLike) -> None:
-    """Bar chart of every episode's influence, removed episodes highlighted, written atomically."""
+    """Bar chart of every episode's score, removed episodes highlighted, written atomically."""
     path = Path(path)
     removed = table["removed"].to_numpy(dtype=bool)
     x = np.arange(len(table))
     figure = Figure(figsize=(max(6.0, 0.25 * len(table)), 4.0), layout="constrained")
     axes = figure.subplots()
-    axes.bar(x[~removed], table["influence"].to_numpy()[~removed], color="tab:blue", label="kept")
-    axes.bar(x[removed], table["influence"].to_numpy()[removed], color="tab:red", label="removed")
+    axes.bar(x[~removed], table["score"].to_numpy()[~removed], color="tab:blue", label="kept")
+    axes.bar(x[removed], table["score"].to_numpy()[removed], color="tab:red", label="removed")
     axes.axhline(0.0, color="black", linewidth=0.8)
     if len(table) <= 40:
         axes.set_xticks(x, [str(e) for e in table["episode"]], rotation=90, fontsize=7)
     axes.set_xlabel("episode")
-    axes.set_ylabel("influence on the reference loss")
-    axes.set_title("Per-episode influence")
+    axes.set_ylabel("score (positive helpful, negative bad)")
+    axes.set_title("Per-episode score")
     axes.legend()
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=120)
