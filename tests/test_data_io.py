@@ -227,3 +227,14 @@ def test_parquet_ids_that_are_lists_are_refused_naming_the_row(tmp_path):
     table().assign(id=[[i] for i in range(5)]).to_parquet(path, index=False)
     with pytest.raises(DemoscrubError, match="row 0, column 'id': holds a list or record"):
         read_demoset(path)
+
+
+def test_an_npz_member_that_is_not_a_numpy_array_is_named(tmp_path):
+    import zipfile
+
+    path = tmp_path / "raw.npz"
+    with zipfile.ZipFile(path, "w") as archive:
+        archive.writestr("states", b"abc")  # no .npy: numpy hands back the raw bytes
+        archive.writestr("actions.npy", b"")
+    with pytest.raises(DemoscrubError, match="member 'states' is not a numpy array"):
+        read_demoset(path)

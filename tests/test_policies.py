@@ -90,7 +90,8 @@ def test_proximal_term_pulls_the_minimum_towards_the_start_as_the_closed_form_sa
     expected = np.linalg.solve(c * x.T @ x + (l2 + proximal) * np.eye(4),
                                c * x.T @ actions + proximal * start.T).T
     found = np.c_[module.weight.detach().numpy(), module.bias.detach().numpy()]
-    np.testing.assert_allclose(found, expected, atol=1e-8)
+    # L-BFGS stops at a gradient norm of 1e-7: the parameters are that close, not closer.
+    np.testing.assert_allclose(found, expected, atol=1e-6)
     assert report.converged and report.l2 == l2
 
 

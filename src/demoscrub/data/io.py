@@ -69,6 +69,10 @@ def _read_table(path: Path) -> pd.DataFrame:
     if what == "parquet":
         _check_labels(frame, path)
         return frame
+    # numpy reads a member whose name lost its .npy (a damaged directory) as raw bytes.
+    raw = [k for k, v in arrays.items() if not isinstance(v, np.ndarray)]
+    if raw:
+        raise DemoscrubError(f"{path}: member {raw[0]!r} is not a numpy array")
     return _npz_to_frame(arrays, path)
 
 
