@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
 STRATEGIES = ("algorithm1", "remove-all-negative", "top-k")
 
@@ -121,22 +122,37 @@ def group_influence(
     demonstrations' influences, so sums keep eq. 11's meaning; ``mean`` ignores episode length.
     Returns (group labels in first-appearance order, aggregated influence).
     """
-    groups = np.asarray(groups)
-    labels, first, inverse = np.unique(groups, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    remap = np.empty_like(order)
-    remap[order] = np.arange(len(order))
-    inverse = remap[inverse.reshape(-1)]
+    inverse, labels = pd.factorize(np.asarray(groups))
     sums = np.bincount(
-        inverse, weights=np.asarray(influence, dtype=np.float64), minlength=len(order)
+        inverse, weights=np.asarray(influence, dtype=np.float64), minlength=len(labels)
     )
     if how == "mean":
-        sums = sums / np.bincount(inverse, minlength=len(order))
+        sums = sums / np.bincount(inverse, minlength=len(labels))
     elif how != "sum":
         raise ValueError(f"unknown aggregation {how!r}; expected 'sum' or 'mean'")
-    return labels[order], sums
+    return np.asarray(labels), sums
 
 
 def rows_of_groups(groups: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Boolean mask of the rows whose group is in ``labels``."""
     return np.isin(np.asarray(groups), np.asarray(labels))
+
+
+def handle_groups(
+    scores: np.ndarray,
+    groups: np.ndarray | None,
+    strategy: str = "algorithm1",
+    alpha: float = 0.10,
+    k: int | None = None,
+    aggregate: str = "sum",
+) -> tuple[Handling, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """A strategy on per-row scores, or with ``groups`` (a label per row) on per-group
+    aggregates, removing whole groups. Returns (handling, kept-row mask, group labels, group
+    scores); the last two are None without groups."""
+    if groups is None:
+        handling = handle(scores, strategy, alpha, k)
+        return handling, handling.kept, None, None
+    labels, group_scores = group_influence(scores, groups, aggregate)
+    handling = handle(group_scores, strategy, alpha, k)
+    kept_rows = ~rows_of_groups(groups, labels[handling.removed])
+    return handling, kept_rows, labels, group_scores

@@ -21,7 +21,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors import DEFAULT_DETECTOR, Scores, detect
 from demoscrub.detectors.paper import compute_influence
 from demoscrub.errors import DemoscrubError
-from demoscrub.handling import Handling, group_influence, handle, rows_of_groups
+from demoscrub.handling import Handling, handle_groups
 from demoscrub.policies.derivation import DerivationReport
 from demoscrub.policies.fit import default_l2, fit_policy
 from demoscrub.policies.io import TrainedPolicy
@@ -68,13 +68,8 @@ def handle_scores(
     """Apply a handling strategy to per-row scores, or to per-episode sums when grouped.
 
     Returns (handling, kept-row mask, group labels, group scores)."""
-    if group_by is None:
-        handling = handle(scores, strategy, alpha, k)
-        return handling, handling.kept, None, None
-    labels, group_scores = group_influence(scores, train.labels(group_by), aggregate)
-    handling = handle(group_scores, strategy, alpha, k)
-    kept_rows = ~rows_of_groups(train.labels(group_by), labels[handling.removed])
-    return handling, kept_rows, labels, group_scores
+    groups = None if group_by is None else train.labels(group_by)
+    return handle_groups(scores, groups, strategy, alpha, k, aggregate)
 
 
 def clean(

@@ -11,7 +11,7 @@ import pandas as pd
 from demoscrub.atomic import all_or_nothing
 from demoscrub.cli.options import Finite
 from demoscrub.cli.paths import Command, Input, Output
-from demoscrub.cli.sources import dataset_options, load_set, load_sets
+from demoscrub.cli.sources import dataset_options, key_options, load_set, load_sets
 from demoscrub.data.checks import check_trainable, implausible_warning
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
@@ -196,16 +196,7 @@ def selection_options(f):
         "--episodes", metavar="LIST", help="Episodes to use (comma-separated indices or names)."
     )(f)
     f = click.option("--mask", metavar="KEY", help="robomimic filter key selecting the demos.")(f)
-    f = click.option(
-        "--action-key", metavar="KEY", help="Action key (robomimic 'actions', LeRobot 'action')."
-    )(f)
-    f = click.option(
-        "--obs-keys",
-        metavar="KEYS",
-        help="Observation keys forming the state, comma-separated (robomimic: required; "
-        "LeRobot: default observation.state).",
-    )(f)
-    return f
+    return key_options(f)
 
 
 @click.command(cls=Command)

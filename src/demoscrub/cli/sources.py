@@ -14,8 +14,8 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
 
 
-def dataset_options(f):
-    """Options for episodic data sets (robomimic HDF5, LeRobot folders, Minari)."""
+def key_options(f):
+    """The state and action keys of an episodic data set."""
     f = click.option(
         "--obs-keys",
         metavar="KEYS",
@@ -23,9 +23,14 @@ def dataset_options(f):
         "required, e.g. robot0_eef_pos,robot0_gripper_qpos; LeRobot: default "
         "observation.state).",
     )(f)
-    f = click.option(
+    return click.option(
         "--action-key", metavar="KEY", help="Action key (robomimic 'actions', LeRobot 'action')."
     )(f)
+
+
+def dataset_options(f):
+    """Options for episodic data sets (robomimic HDF5, LeRobot folders, Minari)."""
+    f = key_options(f)
     f = click.option(
         "--train-mask",
         metavar="KEY",

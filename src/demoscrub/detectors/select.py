@@ -43,7 +43,7 @@ from demoscrub.detectors.kinematic import applies, kinematic_scores
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance, residual_scores
 from demoscrub.errors import DemoscrubError
-from demoscrub.handling import algorithm1, group_influence, rows_of_groups
+from demoscrub.handling import handle_groups
 from demoscrub.policies.derivation import derive_policy
 from demoscrub.policies.fit import policy_l2
 from demoscrub.policies.io import TrainedPolicy
@@ -105,11 +105,7 @@ def split_reference(reference: DemoSet, share: float, seed: int) -> tuple[DemoSe
 
 def removal(scores: np.ndarray, alpha: float, labels: np.ndarray | None) -> np.ndarray:
     """Boolean mask of the rows Algorithm 1 at ``alpha`` removes (whole groups with labels)."""
-    if labels is None:
-        return ~algorithm1(scores, alpha).kept
-    names, group_scores = group_influence(scores, labels)
-    handling = algorithm1(group_scores, alpha)
-    return rows_of_groups(labels, names[handling.removed])
+    return ~handle_groups(scores, labels, "algorithm1", alpha)[1]
 
 
 def candidate_scores(
