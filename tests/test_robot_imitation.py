@@ -404,18 +404,25 @@ def test_sigterm_and_sighup_rest_the_robot_and_exit_128_plus_the_signal(served, 
     clip = tmp_path / "clip"
     write_openpose(clip, [ARMS_OUT] * 3)
     # A fourth frame that never comes, like a stalled camera's: the run waits for it mid-way.
-    os.mkfifo(clip / "clip_000000000003_keypoints.json")
+    stalled = clip / "clip_000000000003_keypoints.json"
+    os.mkfifo(stalled)
     write_policy(tmp_path / "policy.pt", np.array([0.5, 0.3, 0.0, -0.5, 0.5, -0.3, 0.0, 0.5]))
     run = subprocess.Popen(
         [sys.executable, "-m", "demoscrub", "imitate", "--policy", str(tmp_path / "policy.pt"),
          str(clip), "--robot", url, "--settle", "0", "--quiet"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    camera = None
     try:
+        # The run opens the stalled frame only once the third is sent and counted; the open
+        # write end then keeps its read waiting (a signal on the robot's reply would race).
         deadline = time.monotonic() + 60.0
-        while len(sent_angles(motion)) < 3 and run.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert motion.robotIsWakeUp() and run.poll() is None
+        while camera is None and run.poll() is None and time.monotonic() < deadline:
+            try:
+                camera = os.open(stalled, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError:
+                time.sleep(0.02)
+        assert camera is not None and motion.robotIsWakeUp() and run.poll() is None
         signalled = time.monotonic()
         run.send_signal(signum)
         while motion.robotIsWakeUp() and time.monotonic() < signalled + 30.0:
@@ -427,6 +434,8 @@ def test_sigterm_and_sighup_rest_the_robot_and_exit_128_plus_the_signal(served, 
         if run.poll() is None:
             run.kill()
             run.wait()
+        if camera is not None:
+            os.close(camera)
     print(f"{signal.Signals(signum).name}: rested {rested:.3f} s, exited {exited:.2f} s after it")
     assert run.returncode == 128 + signum
     assert err.splitlines() == [
