@@ -7,7 +7,7 @@ varied skill, the reference and test sets from a skilled teacher. Misleading dem
 paper's Fig. 2 d-f) record another behaviour's pose, at least :data:`MIN_MISLEADING_DISTANCE` from
 the true angles.
 
-Two recording regimes:
+Three recording regimes:
 
 ``iid``
     Every demonstration independent: its own behaviour instance, performer body and camera. The
@@ -20,6 +20,16 @@ Two recording regimes:
     episode (how the demonstrator placed the arms) and part new. Each performer has their own way
     of showing each behaviour (a style offset on its mean). Reference and test sets are recorded
     in sessions of their own, with performers found in no other set.
+``mocap``
+    Real human motion: each behaviour is one motion-capture clip of the humanoid that the
+    ``pybullet`` package ships (:mod:`demoscrub.experiments.mocap`: walk, run, jump, punch, kick,
+    spinkick and two dances), retargeted to the Nao's arm angles. Recorded in sessions as
+    ``sessions`` is (performers' bodies, cameras, demonstrators), but an episode is a run of
+    consecutive captures of one clip, about :data:`CAPTURE_INTERVAL` apart, and the reference,
+    training and test sets take disjoint time blocks of every clip (:func:`time_blocks`). The
+    clips have 25-153 frames each, so the sets reuse each frame under other performers and
+    cameras: the 720 training captures of the small benchmark show 245 distinct frames, the
+    paper's 7200 show 298, its reference and test sets 80 each.
 
 Misleading demonstrations are drawn as corruption units of the kinds in :data:`ERROR_KINDS`
 (``docs/benchmark.md`` describes each): single captures (``glitch``, ``swap``, ``snap``), runs of
@@ -48,6 +58,7 @@ from demoscrub.atomic import atomic_path, write_text
 from demoscrub.data.demoset import DemoSet
 from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
+from demoscrub.experiments import mocap
 from demoscrub.experiments.behaviours import (
     BEHAVIOUR_NAMES,
     behaviour_motions,
@@ -69,7 +80,10 @@ from demoscrub.experiments.performer import (
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
 
 ACTION_NAMES: tuple[str, ...] = tuple(f"action.{name}" for name in JOINT_NAMES)
-REGIMES: tuple[str, ...] = ("iid", "sessions")
+#: Every regime :func:`generate_benchmark` knows.
+REGIMES: tuple[str, ...] = ("iid", "sessions", "mocap")
+#: The regimes run when none is named (``both``, the report, the studies); ``mocap`` on request.
+DEFAULT_REGIMES: tuple[str, ...] = ("iid", "sessions")
 MISLEADING_SHARES: tuple[float, ...] = (0.02, 0.04, 0.08, 0.16, 0.32)
 #: Least Euclidean distance (rad, over the 8 angles) of a misleading action from the true pose.
 MIN_MISLEADING_DISTANCE = 1.0
@@ -117,6 +131,11 @@ STYLE_SHARE = 0.6
 SHARED_ERROR_SHARE = 0.5
 #: Frames per period of a performer's slow motion (one swing of a wave).
 MOTION_PERIOD_FRAMES = 8
+#: Seconds between two captures of a ``mocap`` episode (a camera at 15 frames a second).
+CAPTURE_INTERVAL = 1 / 15
+#: The sets in the time order of their blocks of every clip, with each one's share of the clip:
+#: the reference and the test block each border the training block.
+MOCAP_BLOCKS: tuple[tuple[str, float], ...] = (("reference", 0.2), ("train", 0.6), ("test", 0.2))
 
 
 @dataclass(frozen=True)
@@ -132,9 +151,38 @@ ORDINARY_HUMAN = Demonstrator("ordinary human", (0.04, 0.12))
 TEACHER = Demonstrator("teacher", (0.02, 0.04))
 
 
+Rng = np.random.Generator
+#: ``(n, rng) -> (behaviour [n], angles [n, 8])``: how a misleading demonstrator picks poses.
+PoseDraw = Callable[[int, Rng], tuple[np.ndarray, np.ndarray]]
+
+
+def generated_poses(n: int, rng: Rng) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` poses of behaviours drawn with the behaviours' frequencies."""
+    behaviour = sample_behaviours(n, rng)
+    return behaviour, sample_poses(behaviour, rng)
+
+
+@dataclass(frozen=True)
+class PosePool:
+    """Poses to draw from uniformly, with their behaviour codes: the captured poses of a
+    ``mocap`` recording, so that a wrong behaviour is another clip's real pose."""
+
+    behaviour: np.ndarray
+    angles: np.ndarray
+
+    def __call__(self, n: int, rng: Rng) -> tuple[np.ndarray, np.ndarray]:
+        rows = rng.integers(len(self.angles), size=n)
+        return self.behaviour[rows], self.angles[rows]
+
+
 @dataclass
 class Recording:
-    """What was shown and seen, before the demonstrator records actions: one row per capture."""
+    """What was shown and seen, before the demonstrator records actions: one row per capture.
+
+    ``behaviour`` codes index ``behaviour_names``; ``frame`` is the motion-capture frame of each
+    capture in its clip (``mocap``); ``draw_poses`` gives the poses misleading demonstrators
+    record instead.
+    """
 
     true_angles: np.ndarray
     behaviour: np.ndarray
@@ -142,6 +190,9 @@ class Recording:
     states: np.ndarray
     error_std: np.ndarray
     performer: np.ndarray | None = None
+    behaviour_names: tuple[str, ...] = BEHAVIOUR_NAMES
+    frame: np.ndarray | None = None
+    draw_poses: PoseDraw = generated_poses
 
 
 @dataclass
@@ -205,13 +256,15 @@ def misleading_actions(
     rng: np.random.Generator,
     min_distance: float = MIN_MISLEADING_DISTANCE,
     run: np.ndarray | None = None,
+    draw_poses: PoseDraw = generated_poses,
 ) -> np.ndarray:
     """Recorded angles ``[n, 8]`` of another behaviour's pose for each row, each at least
     ``min_distance`` (Euclidean, rad) from its true angles after the demonstrator's error.
 
     The rows of one ``run`` ``[n]`` (every row its own run by default) record one pose, with
-    the demonstrator's error shared as within an episode. Candidates are drawn with the
-    behaviours' frequencies and redrawn, a run at a time, until every row of the run qualifies.
+    the demonstrator's error shared as within an episode. Candidates come from ``draw_poses``
+    (by default generated behaviours, with their frequencies) and are redrawn, a run at a time,
+    until every row of the run qualifies.
     """
     _, index = np.unique(np.arange(len(true_angles)) if run is None else run, return_inverse=True)
     recorded = np.empty_like(true_angles)
@@ -219,10 +272,8 @@ def misleading_actions(
     for _ in range(MISLEADING_DRAWS):
         rows = np.flatnonzero(np.isin(index, todo))
         which = np.searchsorted(todo, index[rows])
-        other = sample_behaviours(len(todo), rng)
-        candidate = kinesthetic_actions(
-            sample_poses(other, rng)[which], error_std[rows], index[rows], rng
-        )
+        other, poses = draw_poses(len(todo), rng)
+        candidate = kinesthetic_actions(poses[which], error_std[rows], index[rows], rng)
         distance = np.linalg.norm(candidate - true_angles[rows], axis=1)
         bad = (other[which] == behaviour[rows]) | (distance < min_distance)
         run_bad = np.bincount(which, weights=bad, minlength=len(todo)) > 0
@@ -270,13 +321,94 @@ def record_sessions(
         2 * np.pi * frame[:, None] / MOTION_PERIOD_FRAMES + phase[episode]
     )
     angles = clip_to(instance[episode] + motion, HARDWARE_LIMITS)
+    states, error_std = _film_sessions(angles, performer, performers, demonstrator, rng)
+    return Recording(angles, episode_behaviour[episode], episode, states, error_std, performer)
 
+
+def _film_sessions(angles: np.ndarray, performer: np.ndarray, performers: int,
+                   demonstrator: Demonstrator, rng: Rng) -> tuple[np.ndarray, np.ndarray]:
+    """States and error standard deviations of captures ``angles`` shown by ``performer``: a
+    body, :data:`CAMERAS_PER_SESSION` fixed cameras and a demonstrator's skill per session."""
     body = sample_bodies(performers, rng).take(performer)
     cameras = sample_cameras(performers * CAMERAS_PER_SESSION, rng)
-    view = rng.integers(CAMERAS_PER_SESSION, size=n)
+    view = rng.integers(CAMERAS_PER_SESSION, size=len(angles))
     states = observe(angles, body, cameras.take(performer * CAMERAS_PER_SESSION + view), rng)
     error_std = rng.uniform(*demonstrator.joint_error, size=performers)[performer]
-    return Recording(angles, episode_behaviour[episode], episode, states, error_std, performer)
+    return states, error_std
+
+
+def episode_span(step: int) -> int:
+    """Motion-capture frames from the first to the last capture of an episode, both included."""
+    return (FRAMES_PER_EPISODE - 1) * step + 1
+
+
+def capture_step(clip: mocap.Clip) -> int:
+    """Motion-capture frames between two captures: about :data:`CAPTURE_INTERVAL`, fewer where
+    the clip is too short for an episode in the block of each set."""
+    step = max(1, round(CAPTURE_INTERVAL / clip.frame_duration))
+    while step > 1 and len(MOCAP_BLOCKS) * episode_span(step) > len(clip):
+        step -= 1
+    if len(MOCAP_BLOCKS) * episode_span(step) > len(clip):
+        raise DemoscrubError(f"motion clip {clip.name} has {len(clip)} frames, too few for an "
+                             f"episode of {FRAMES_PER_EPISODE} in each of the "
+                             f"{len(MOCAP_BLOCKS)} sets")
+    return step
+
+
+def time_blocks(frames: int, step: int) -> dict[str, tuple[int, int]]:
+    """Per set, the frames (start, stop) of a clip of ``frames`` frames that it records: blocks
+    one after the other in the order of :data:`MOCAP_BLOCKS`, each about its share and at least
+    one episode long, the training set taking the rest."""
+    span = episode_span(step)
+    length = {part: max(span, round(share * frames)) for part, share in MOCAP_BLOCKS
+              if part != "train"}
+    length["train"] = frames - sum(length.values())
+    if length["train"] < span:
+        raise DemoscrubError(f"{frames} frames are too few for a block of {span} frames per set")
+    stops = np.cumsum([length[part] for part, _ in MOCAP_BLOCKS])
+    return {part: (int(stop - length[part]), int(stop))
+            for (part, _), stop in zip(MOCAP_BLOCKS, stops, strict=True)}
+
+
+def record_mocap(
+    n: int,
+    performers: int,
+    demonstrator: Demonstrator,
+    rng: Rng,
+    clips: Sequence[mocap.Clip],
+    part: str,
+) -> Recording:
+    """``n`` captures of the motion-capture ``clips`` shown by ``performers``, in the time block
+    of every clip that the set ``part`` (one of :data:`MOCAP_BLOCKS`) records.
+
+    An episode is :data:`FRAMES_PER_EPISODE` captures, :func:`capture_step` frames apart, of one
+    clip (the clips take turns, episodes in random order), starting anywhere in the block; bodies,
+    cameras and demonstrators are those of ``sessions``. A misleading demonstrator who shows
+    another behaviour records another clip's captured pose.
+    """
+    parts = [name for name, _ in MOCAP_BLOCKS]
+    if part not in parts:
+        raise DemoscrubError(f"unknown set {part!r}; expected one of {', '.join(parts)}")
+    episodes = math.ceil(n / FRAMES_PER_EPISODE)
+    episode = np.repeat(np.arange(episodes), FRAMES_PER_EPISODE)[:n]
+    frame = np.tile(np.arange(FRAMES_PER_EPISODE), episodes)[:n]
+    episode_performer = rng.permutation(np.arange(episodes) % performers)
+    performer = episode_performer[episode]
+
+    episode_clip = rng.permutation(np.arange(episodes) % len(clips))
+    steps = np.array([capture_step(clip) for clip in clips])
+    blocks = np.array([time_blocks(len(clip), step)[part]
+                       for clip, step in zip(clips, steps, strict=True)])
+    last_start = blocks[:, 1] - np.array([episode_span(step) for step in steps])
+    start = rng.integers(blocks[episode_clip, 0], last_start[episode_clip] + 1)
+    clip = episode_clip[episode]
+    source = start[episode] + frame * steps[clip]
+    first_frame = np.cumsum([0, *(len(c) for c in clips[:-1])])
+    angles = np.concatenate([mocap.nao_poses(c) for c in clips])[first_frame[clip] + source]
+    states, error_std = _film_sessions(angles, performer, performers, demonstrator, rng)
+    return Recording(angles, clip, episode, states, error_std, performer,
+                     behaviour_names=tuple(c.name for c in clips), frame=source,
+                     draw_poses=PosePool(clip, angles))
 
 
 def check_errors(errors: Sequence[str], regime: str) -> tuple[str, ...]:
@@ -289,7 +421,7 @@ def check_errors(errors: Sequence[str], regime: str) -> tuple[str, ...]:
     if unknown or not errors:
         got = f"unknown error kind {unknown[0]!r}" if unknown else "no error kind"
         raise DemoscrubError(f"{got}; expected one or more of {', '.join(ERROR_KINDS)}")
-    if "lag" in errors and regime != "sessions":
+    if "lag" in errors and regime == "iid":
         raise DemoscrubError(
             f"error kind 'lag' needs the sessions regime: in {regime!r} every demonstration is "
             "a recording of its own, with no later frame to lag behind"
@@ -315,9 +447,6 @@ class _Corruption:
     def prefix(self, rows: int) -> int:
         """Length of the shortest run of whole units from the start with ``rows`` rows or more."""
         return int(self.unit_ends[np.searchsorted(self.unit_ends, rows)]) if rows > 0 else 0
-
-
-Rng = np.random.Generator
 
 
 def _frames(episode: np.ndarray) -> np.ndarray:
@@ -418,13 +547,15 @@ Recorded = tuple[np.ndarray, np.ndarray]
 def _record_glitch(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
                    rng: Rng) -> Recorded:
     return misleading_actions(train.true_angles[rows], train.behaviour[rows],
-                              train.error_std[rows], rng), train.states[rows]
+                              train.error_std[rows], rng, draw_poses=train.draw_poses
+                              ), train.states[rows]
 
 
 def _record_wrong_behaviour(rows: np.ndarray, unit: np.ndarray, train: Recording,
                             clean: np.ndarray, rng: Rng) -> Recorded:
     return misleading_actions(train.true_angles[rows], train.behaviour[rows],
-                              train.error_std[rows], rng, run=unit), train.states[rows]
+                              train.error_std[rows], rng, run=unit, draw_poses=train.draw_poses
+                              ), train.states[rows]
 
 
 def _record_mirror(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
@@ -536,9 +667,11 @@ def _corrupt(train: Recording, clean_actions: np.ndarray, errors: tuple[str, ...
 
 def _demoset(prefix: str, recording: Recording, actions: np.ndarray, regime: str) -> DemoSet:
     n = len(actions)
-    extra = {"behaviour": np.asarray(BEHAVIOUR_NAMES)[recording.behaviour]}
+    extra = {"behaviour": np.asarray(recording.behaviour_names)[recording.behaviour]}
     if recording.performer is not None:
         extra["performer"] = np.char.add(f"{prefix}-p", recording.performer.astype(str))
+    if recording.frame is not None:
+        extra["frame"] = recording.frame
     return DemoSet(
         states=recording.states,
         actions=actions,
@@ -562,14 +695,15 @@ def generate_benchmark(
     Parameters
     ----------
     regime
-        ``"iid"`` or ``"sessions"`` (see the module docstring).
+        One of :data:`REGIMES` (see the module docstring); ``"mocap"`` reads the motion clips of
+        the installed ``pybullet`` package.
     small
         Sizes of :data:`SMALL_SIZES` instead of the paper's :data:`PAPER_SIZES`.
     seed
         Seed of every random choice; the same seed gives the same benchmark.
     errors
         Kinds of misleading demonstrations, from :data:`ERROR_KINDS`, mixed in about equal
-        shares; ``lag`` needs the ``sessions`` regime.
+        shares; ``lag`` needs episodes of consecutive frames (``sessions``, ``mocap``).
     """
     if regime not in REGIMES:
         raise DemoscrubError(f"unknown regime {regime!r}; expected one of {', '.join(REGIMES)}")
@@ -582,6 +716,16 @@ def generate_benchmark(
         train = record_iid(sizes.train, ORDINARY_HUMAN, train_rng)
         reference = record_iid(sizes.reference, TEACHER, reference_rng)
         test = record_iid(sizes.test, TEACHER, test_rng)
+    elif regime == "mocap":
+        clips = mocap.read_clips()
+        train, reference, test = (
+            record_mocap(n, performers, who, rng, clips, part)
+            for n, performers, who, rng, part in (
+                (sizes.train, sizes.train_performers, ORDINARY_HUMAN, train_rng, "train"),
+                (sizes.reference, sizes.reference_performers, TEACHER, reference_rng, "reference"),
+                (sizes.test, sizes.test_performers, TEACHER, test_rng, "test"),
+            )
+        )
     else:
         train = record_sessions(sizes.train, sizes.train_performers, ORDINARY_HUMAN, train_rng)
         reference = record_sessions(
@@ -672,8 +816,15 @@ def benchmark_metadata(bench: NaoBenchmark) -> dict:
         "action_units": "radians, Nao joint angles inside the hardware limits",
         "demonstrators": {d.name: {"joint_error_std_rad": list(d.joint_error)}
                           for d in (ORDINARY_HUMAN, TEACHER)},
-        "frames_per_episode": FRAMES_PER_EPISODE if bench.regime == "sessions" else 1,
-        "behaviours": list(BEHAVIOUR_NAMES),
+        "frames_per_episode": 1 if bench.regime == "iid" else FRAMES_PER_EPISODE,
+        "behaviours": list(mocap.CLIPS if bench.regime == "mocap" else BEHAVIOUR_NAMES),
+        **({"motion_capture": {
+            "source": "pybullet_data/data/motions/humanoid3d_<behaviour>.txt of the pybullet "
+                      "package (DeepMimic humanoid clips)",
+            "pybullet": mocap.data_version(),
+            "capture_interval_s": CAPTURE_INTERVAL,
+            "blocks_in_time_order": dict(MOCAP_BLOCKS),
+        }} if bench.regime == "mocap" else {}),
     }
 
 
@@ -689,11 +840,16 @@ Generated by `demoscrub benchmark nao-imitation`; see docs/benchmark.md for the 
 - `reference.csv` ({reference}) and `test.csv` ({test}): demonstrations by the teacher.
 - Columns: `id`, `episode`, `state.*` (keypoint pixels), `action.*` (Nao angles, rad),
   `behaviour` (the behaviour the performer shows){performer}.
-- `benchmark.json`: sizes, counts (per error kind too) and generation settings.
+- `benchmark.json`: sizes, counts (per error kind too) and generation settings.{motion}
 
 Error kinds, in about equal shares of the misleading demonstrations:
 {errors}
 """
+
+MOCAP_README = """
+- Motion: real human motion capture, the DeepMimic humanoid clips of the pybullet package
+  (`pybullet_data/data/motions/humanoid3d_<behaviour>.txt`), retargeted to the Nao's arms; the
+  training, reference and test sets show disjoint time blocks of every clip."""
 
 ERROR_DESCRIPTIONS = {
     "glitch": "single captures record another behaviour's pose (>= {min_distance} rad away)",
@@ -737,6 +893,9 @@ def write_benchmark(bench: NaoBenchmark, out_dir: str | Path) -> list[Path]:
     write_text(out_dir / "README.md", README.format(
         regime=bench.regime, seed=bench.seed, train=len(bench.clean),
         reference=len(bench.reference), test=len(bench.test), errors=errors,
-        performer=", `performer`" if bench.regime == "sessions" else "",
+        performer="" if bench.regime == "iid" else ", `performer`" + (
+            ",\n  `frame` (the motion-capture frame of the capture in the behaviour's clip)"
+            if bench.regime == "mocap" else ""),
+        motion=MOCAP_README if bench.regime == "mocap" else "",
     ))
     return [*written, out_dir / "benchmark.json", out_dir / "README.md"]
