@@ -1,15 +1,19 @@
-"""The ``reproduce`` command: a --quick run writes the report and prints the headline."""
+"""The ``reproduce`` command: a --quick run writes the report and prints the headline; --errors
+adds the error-kind study."""
 
 from __future__ import annotations
 
 import json
 from types import SimpleNamespace
 
+import pandas as pd
 import pytest
 from click.testing import CliRunner
 
 from demoscrub.cli.experiments import reproduce
+from demoscrub.cli.main import cli
 from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.error_kinds import STUDY_DETECTORS, error_kind_table
 
 
 @pytest.fixture(scope="module")
@@ -26,6 +30,9 @@ def test_quick_run_writes_the_report(quick_run):
     for name in ("report.md", "report.html", "results.json"):
         assert (out / name).stat().st_size > 0
     assert (out / "figures" / "fig3_influence_iid.png").exists()
+    # The error-kind study is asked for, never run by default.
+    assert not (out / "error_kinds.csv").exists()
+    assert "## Error kinds" not in (out / "report.md").read_text()
 
 
 def test_report_explains_r_for_the_detector_it_ran(quick_run):
@@ -74,3 +81,65 @@ def test_unknown_policy_or_detector_is_a_user_error(tmp_path, option, value):
     result = CliRunner().invoke(reproduce, ["--quick", "--out", str(tmp_path), option, value])
     assert isinstance(result.exception, DemoscrubError)
     assert value in str(result.exception)
+
+
+#: The columns of demoscrub.experiments.error_kinds.error_kind_table for one kind alone.
+ERROR_KIND_COLUMNS = [
+    "regime", "errors", "share", "detector", "auto", "alpha", "auroc", "auroc_length_controlled",
+    "average_precision", "n_misleading", "n_removed", "precision", "recall", "pcr_before",
+    "pcr_after", "pcr_oracle", "gap_recovered", "seconds", "derive_seconds",
+]
+
+
+@pytest.fixture(scope="module")
+def error_kind_run(tmp_path_factory):
+    # The linear policy keeps the study's full derivations to seconds.
+    out = tmp_path_factory.mktemp("reproduce-errors")
+    result = CliRunner().invoke(cli, ["reproduce", "--quick", "--regime", "iid", "--policy",
+                                      "linear", "--detector", "paper", "--errors", "glitch",
+                                      "--quiet", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_errors_adds_the_error_kind_section_figure_and_csv(error_kind_run):
+    out = error_kind_run
+    table = pd.read_csv(out / "error_kinds.csv")
+    assert list(table.columns) == ERROR_KIND_COLUMNS
+    assert len(table) == 2 * len(STUDY_DETECTORS)  # shares 8 % and 32 %, each detector
+    assert set(table["regime"]) == {"iid"} and set(table["errors"]) == {"glitch"}
+    assert list(table["share"].drop_duplicates()) == [0.08, 0.32]
+    markdown = (out / "report.md").read_text()
+    section = markdown[markdown.index("## Error kinds"):markdown.index("## Derivations")]
+    assert section.count("| iid | glitch |") == len(table)
+    assert (out / "figures" / "error_kinds.png").exists()
+    assert "figures/error_kinds.png" in section
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["meta"]["error_kinds"] == ["glitch"]
+    assert "--errors glitch" in saved["meta"]["command"]
+    assert len(saved["error_kind_table"]) == len(table)
+
+
+def test_the_error_kind_table_is_the_studys_for_the_runs_seed_and_policy(error_kind_run):
+    table = pd.read_csv(error_kind_run / "error_kinds.csv")
+    paper = table[table["detector"] == "paper"].reset_index(drop=True)
+    again = error_kind_table(("iid",), ("glitch",), detectors=("paper",), small=True, seed=0,
+                             policy="linear")
+    timings = ["seconds", "derive_seconds"]
+    pd.testing.assert_frame_equal(paper.drop(columns=timings), again.drop(columns=timings),
+                                  check_dtype=False)
+
+
+@pytest.mark.parametrize("errors, regime, message", [
+    ("glitch,nope", "iid", "--errors: unknown error kind 'nope'; expected one or more of glitch"),
+    ("lag", "iid", "--errors: error kind 'lag' needs"),
+    (",", "both", "--errors: no error kind"),
+])
+def test_errors_the_study_cannot_run_are_refused_in_one_line(tmp_path, errors, regime, message):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(cli, ["reproduce", "--quick", "--regime", regime, "--errors",
+                                      errors, "--out", str(out)])
+    assert result.exit_code == 2
+    assert result.stderr.startswith(f"demoscrub: error: {message}")
+    assert result.stderr.count("\n") == 1
+    assert not out.exists()

@@ -169,3 +169,73 @@ def test_detector_study_gets_its_table_and_figure(results, written, tmp_path):
     assert f"figures/{pages.DETECTORS_FIGURE}.png" in markdown
     assert markdown.count("| cv-residual | sessions |") == 2
     assert json.loads((tmp_path / "results.json").read_text())["detector_table"][1]["auroc"] == 0.99
+
+
+def error_kind_study() -> pd.DataFrame:
+    """An error-kind table as error_kind_table returns it: two kinds alone and mixed, two shares,
+    the paper detector and auto (which chose cv-residual)."""
+    rows = []
+    for regime in ("iid", "sessions"):
+        for errors in ("glitch", "mirror", "glitch+mirror"):
+            for share in (0.08, 0.32):
+                for name, auto, auroc in (("paper", False, 0.7), ("cv-residual", True, 0.99)):
+                    row = {"regime": regime, "errors": errors, "share": share,
+                           "detector": name, "auto": auto, "alpha": 0.1, "auroc": auroc,
+                           "auroc_length_controlled": auroc - 0.1, "average_precision": auroc,
+                           "n_misleading": 58, "n_removed": 60, "precision": 0.9,
+                           "recall": 0.93, "pcr_before": 20.0, "pcr_after": 40.0,
+                           "pcr_oracle": 20.5 if share == 0.08 else 55.0,
+                           "gap_recovered": None if share == 0.08 else 20 / 35,
+                           "seconds": 1.0, "derive_seconds": 2.0}
+                    if errors == "glitch+mirror":
+                        row |= {"recall_glitch": 0.9, "recall_mirror": 0.5}
+                    rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def test_error_kind_rows_name_autos_choice_and_show_the_recall_of_each_kind_of_a_mixture():
+    shown = pages.error_kind_rows(error_kind_study())
+    assert list(shown.columns) == [*pages.ERROR_KIND_COLUMNS, "recall_glitch", "recall_mirror",
+                                   "seconds"]
+    first, auto32 = shown.iloc[0], shown.iloc[3]
+    assert (first["detector"], first["share"], first["gap_recovered"]) == ("paper", "8%", "–")
+    assert (auto32["detector"], auto32["gap_recovered"]) == ("auto (cv-residual)", "0.571")
+    assert first["recall_glitch"] == "–" and shown.iloc[-1]["recall_mirror"] == "0.500"
+    alone = pages.error_kind_rows(error_kind_study().query("errors == 'glitch'")
+                                  .drop(columns=["recall_glitch", "recall_mirror"]))
+    assert "recall_glitch" not in alone.columns
+
+
+def test_error_kind_study_gets_its_section_figure_and_csv(results, written, tmp_path):
+    study = error_kind_study()
+    meta = {"command": "demoscrub reproduce <test>", "seconds": 1.0, "quick": True,
+            "regimes": list(results)}
+    paths = pages.write_report(tmp_path, results, meta, written[2], error_kind_table=study)
+    figure = tmp_path / "figures" / f"{pages.ERROR_KINDS_FIGURE}.png"
+    csv = tmp_path / pages.ERROR_KINDS_CSV
+    assert {figure, csv} <= set(paths)
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    pd.testing.assert_frame_equal(pd.read_csv(csv), study)
+    markdown = (tmp_path / "report.md").read_text()
+    section = markdown[markdown.index("## Error kinds"):markdown.index("## Derivations")]
+    assert section.count("| sessions | glitch+mirror |") == 4
+    assert f"figures/{pages.ERROR_KINDS_FIGURE}.png" in section
+    html = (tmp_path / "report.html").read_text()
+    assert "<h2>Error kinds</h2>" in html
+    assert html.count('src="data:image/png;base64,') == len(written[2]) + 1
+    saved = json.loads((tmp_path / "results.json").read_text())["error_kind_table"]
+    assert len(saved) == len(study) and saved[-1]["recall_mirror"] == 0.5
+
+
+def test_the_report_is_written_all_or_nothing(results, written, tmp_path):
+    class Unwritable(pd.DataFrame):
+        def to_csv(self, *args, **kwargs):
+            raise OSError("disk full")
+
+    (tmp_path / "report.md").write_text("the previous report")
+    meta = {"command": "c", "seconds": 1.0}
+    with pytest.raises(OSError, match="disk full"):
+        pages.write_report(tmp_path, results, meta, written[2],
+                           error_kind_table=Unwritable(error_kind_study()))
+    assert [p.name for p in tmp_path.iterdir()] == ["report.md"]
+    assert (tmp_path / "report.md").read_text() == "the previous report"

@@ -18,6 +18,7 @@ from demoscrub.experiments.generator import (
     generate_benchmark,
     write_benchmark,
 )
+from demoscrub.experiments.reproduce import check_error_kinds
 from demoscrub.policies.nao_imitation import NaoImitationPolicy
 from demoscrub.progress import progress_bar
 
@@ -79,11 +80,16 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
               help="Policy to derive (nao-imitation, mlp, convnet, linear).")
 @click.option("--detector", default=DEFAULT_DETECTOR, show_default=True,
               help="Detector that scores the training demonstrations.")
+@click.option("--errors", metavar="KIND,KIND,...",
+              help="Add the error-kind study for these kinds of misleading demonstrations, "
+              f"comma-separated ({', '.join(ERROR_KINDS)}): each alone and, with several, all "
+              "mixed, on the small sets: a table, a figure and error_kinds.csv in the report "
+              "(lag: not in iid; see docs/benchmark.md).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print the headline as JSON instead of a table.")
 def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, detector: str,
-              quiet: bool, as_json: bool) -> None:
+              errors: str | None, quiet: bool, as_json: bool) -> None:
     """Run the paper's experiments (Table III-IV, Fig. 3-8, baselines, detection quality,
     influence fidelity, alpha selection) on the generated benchmark and write a report.
 
@@ -95,12 +101,21 @@ def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, d
     from demoscrub.report.pages import jsonable
 
     regimes = REGIMES if regime == "both" else (regime,)
+    kinds = None
+    if errors is not None:
+        try:
+            kinds = check_error_kinds([k.strip() for k in errors.split(",") if k.strip()],
+                                      regimes)
+        except DemoscrubError as exc:
+            raise DemoscrubError(f"--errors: {exc}") from None
     command = shlex.join(["demoscrub", "reproduce", "--out", str(out_dir), "--seed", str(seed),
                           "--regime", regime, "--policy", policy, "--detector", detector]
-                         + (["--quick"] if quick else []))
+                         + (["--quick"] if quick else [])
+                         + ([] if kinds is None else ["--errors", ",".join(kinds)]))
     results = run(out_dir, regimes=regimes, quick=quick, seed=seed, policy=policy,
-                  detector=detector, quiet=quiet, command=command)
-    click.echo(f"report: {out_dir / 'report.html'} (and report.md, results.json)", err=True)
+                  detector=detector, error_kinds=kinds, quiet=quiet, command=command)
+    also = "report.md, results.json" + ("" if kinds is None else ", error_kinds.csv")
+    click.echo(f"report: {out_dir / 'report.html'} (and {also})", err=True)
     if as_json:
         click.echo(json.dumps(jsonable(headline_json(results)), indent=1))
     else:

@@ -12,7 +12,7 @@ from demoscrub.detectors.registry import DEFAULT_DETECTOR, DETECTORS
 from demoscrub.errors import DemoscrubError, check_choice
 from demoscrub.experiments.generator import REGIMES
 from demoscrub.experiments.paper import FULL, QUICK
-from demoscrub.experiments.reproduce import run_regimes
+from demoscrub.experiments.reproduce import check_error_kinds, run_regimes
 from demoscrub.policies.models import POLICIES
 from demoscrub.policies.nao_imitation import NaoImitationPolicy
 from demoscrub.progress import progress_bar
@@ -29,13 +29,17 @@ def reproduce(
     seed: int = 0,
     policy: str = NaoImitationPolicy.name,
     detector: str = DEFAULT_DETECTOR,
+    error_kinds: Sequence[str] | None = None,
     quiet: bool = False,
     command: str = "demoscrub reproduce",
 ) -> dict[str, dict]:
     """Run every experiment for ``regimes`` and write the report into ``out_dir``.
 
     ``quick`` uses the small benchmark (720 / 240 / 240 demonstrations) and smaller training
-    budgets. Returns the results per regime (what :func:`headline_text` summarises).
+    budgets. ``error_kinds`` adds the error-kind study
+    (:func:`~demoscrub.experiments.error_kinds.error_kind_table`) for these kinds, each alone and
+    all mixed, on the small sets. Returns the results per regime (what :func:`headline_text`
+    summarises).
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -44,19 +48,24 @@ def reproduce(
         check_choice("regime", regime, REGIMES)
     check_choice("policy", policy, POLICIES)
     check_choice("detector", detector, DETECTORS)
+    if error_kinds is not None:
+        error_kinds = check_error_kinds(error_kinds, regimes)
     settings = QUICK if quick else FULL
     start = time.perf_counter()
     runs = run_regimes(regimes, settings=settings, seed=seed, policy=policy, detector=detector,
-                       render=render_figures, detector_study=not quick, quiet=quiet)
+                       render=render_figures, detector_study=not quick,
+                       error_kinds=error_kinds or (), quiet=quiet)
     meta = {
         "command": command,
         "seconds": time.perf_counter() - start,
         "quick": quick,
         "regimes": list(regimes),
         "detector_study": "skipped" if quick else "ran",
+        "error_kinds": None if error_kinds is None else list(error_kinds),
     }
     with progress_bar("writing the report", total=1, quiet=quiet) as bar:
-        write_report(out_dir, runs.results, meta, runs.images, runs.detector_table)
+        write_report(out_dir, runs.results, meta, runs.images, runs.detector_table,
+                     runs.error_kind_table)
         bar.advance()
     return runs.results
 

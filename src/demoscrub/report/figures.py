@@ -299,3 +299,54 @@ def detectors_figure(table: pd.DataFrame) -> Figure:
     pcr_ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     return fig
+
+
+def error_kinds_figure(table: pd.DataFrame) -> Figure:
+    """The error-kind study, one row of panels per regime: each detector's AUROC, and the share
+    of the test-PCR gap to the oracle its removal recovered, per error kind (or mixture) and
+    misleading share. ``auto`` is one series whichever candidate it chose."""
+    table = table.assign(series=np.where(table["auto"], "auto", table["detector"]))
+    regimes = list(dict.fromkeys(table["regime"]))
+    detectors = list(dict.fromkeys(table["series"]))
+    colours = dict(zip(detectors, ("tab:olive", "tab:orange", "tab:purple", "tab:blue",
+                                   "tab:brown", "tab:pink"), strict=False))
+    cases = {regime: list(dict.fromkeys(zip(group["errors"], group["share"], strict=True)))
+             for regime, group in table.groupby("regime", sort=False)}
+    most = max(len(c) for c in cases.values())
+    panel = max(4.5, 0.22 * most * len(detectors) + 1.5)
+    fig = Figure(figsize=(2 * panel + 1.5, 3.4 * len(regimes)))
+    axes = fig.subplots(len(regimes), 2, squeeze=False)
+    width = 0.8 / len(detectors)
+    values = {(row.series, row.regime, row.errors, row.share): row
+              for row in table.itertuples(index=False)}
+    for (auroc_ax, gap_ax), regime in zip(axes, regimes, strict=True):
+        x = np.arange(len(cases[regime]))
+        for k, name in enumerate(detectors):
+            offset = (k - (len(detectors) - 1) / 2) * width
+            rows = [values.get((name, regime, *case)) for case in cases[regime]]
+            for ax, column in ((auroc_ax, "auroc"), (gap_ax, "gap_recovered")):
+                heights = [np.nan if row is None else _number(getattr(row, column))
+                           for row in rows]
+                ax.bar(x + offset, heights, width, label=name, color=colours.get(name))
+        auroc_ax.axhline(0.5, color="0.6", lw=0.6, ls="--")
+        auroc_ax.set_ylim(0.0, 1.0)
+        gap_ax.axhline(1.0, color=STAGE_COLOURS["oracle"], lw=0.8, label="oracle")
+        gap_ax.axhline(0.0, color=STAGE_COLOURS["before"], lw=0.8, ls="--", label="before")
+        labels = [_case_label(errors, share) for errors, share in cases[regime]]
+        for ax, title in ((auroc_ax, "AUROC (misleading vs correct)"),
+                          (gap_ax, "share of the PCR gap recovered")):
+            ax.set_xticks(x, labels, fontsize=7)
+            ax.set_title(f"{regime}: {title}", fontsize=10)
+    axes[0, 1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    return fig
+
+
+def _case_label(errors: str, share: float) -> str:
+    """``"glitch+mirror", 0.08`` -> three lines: ``glitch+``, ``mirror``, ``8 %``."""
+    return errors.replace("+", "+\n") + f"\n{100 * share:g} %"
+
+
+def _number(value) -> float:
+    """A table cell as a float for a bar; undefined (None) as NaN, which draws no bar."""
+    return np.nan if value is None else float(value)

@@ -21,7 +21,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from demoscrub.atomic import atomic_path, write_text
+from demoscrub.atomic import all_or_nothing
+from demoscrub.experiments.error_kinds import LEAST_GAP, PAPER_ALPHA
 from demoscrub.experiments.results import RegimeResult
 from demoscrub.metrics import COVARIATE_SHIFT_AUC
 from demoscrub.report import figures
@@ -323,6 +324,24 @@ def formatted_study(frame: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({name: column(name, frame[name]) for name in frame.columns})
 
 
+#: The error-kind table's columns on the page, before the recall of each kind in a mixture.
+ERROR_KIND_COLUMNS = (
+    "regime", "errors", "share", "detector", "alpha", "auroc", "auroc_length_controlled",
+    "average_precision", "n_misleading", "n_removed", "precision", "recall", "pcr_before",
+    "pcr_after", "pcr_oracle", "gap_recovered",
+)
+
+
+def error_kind_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """The error-kind study for the page, formatted as :func:`formatted_study`: ``auto``'s rows
+    name the candidate it chose, and the recall of each kind appears where a mixture has it."""
+    recalls = [c for c in table.columns if c.startswith("recall_") and table[c].notna().any()]
+    named = [f"auto ({name})" if auto else name
+             for name, auto in zip(table["detector"], table["auto"], strict=True)]
+    shown = table.assign(detector=named)
+    return formatted_study(shown[[*ERROR_KIND_COLUMNS, *recalls, "seconds"]])
+
+
 # ---------------------------------------------------------------------------------------------
 # Sentences computed from the results
 
@@ -446,6 +465,9 @@ FIGURE_DPI = 90
 
 #: The picture of the detector study (one for all regimes).
 DETECTORS_FIGURE = "detectors"
+#: The picture and the table file of the error-kind study (one of each for all regimes).
+ERROR_KINDS_FIGURE = "error_kinds"
+ERROR_KINDS_CSV = "error_kinds.csv"
 
 
 def figure_name(name: str, regime: str) -> str:
@@ -453,7 +475,8 @@ def figure_name(name: str, regime: str) -> str:
 
 
 def build_page(results: Results, meta: Mapping,
-               detector_table: pd.DataFrame | None = None) -> list[Block]:
+               detector_table: pd.DataFrame | None = None,
+               error_kind_table: pd.DataFrame | None = None) -> list[Block]:
     """The report as blocks. ``meta`` holds the command line and seconds; pictures are referred
     to by name (``figures/<name>.png``)."""
     regimes = list(results)
@@ -590,6 +613,8 @@ def build_page(results: Results, meta: Mapping,
         blocks.append(Paragraph("The detectors x regimes x corruption levels table "
                                 "(demoscrub.experiments.detection) is part of the full run, not "
                                 "of --quick."))
+    if error_kind_table is not None:
+        blocks += error_kind_section(error_kind_table)
     blocks += [
         Heading("Derivations and influence computations"),
         Table(derivation_table(results), "Each base policy's derivation and its influence "
@@ -602,6 +627,38 @@ def build_page(results: Results, meta: Mapping,
                       for r in regimes) + "."),
     ]
     return blocks
+
+
+def error_kind_section(table: pd.DataFrame) -> list[Block]:
+    """The error-kind study: what was run, the table (also in ``error_kinds.csv``), the figure."""
+    shares = ", ".join(percent(share) for share in dict.fromkeys(table["share"]))
+    detectors = ", ".join(dict.fromkeys(
+        "auto" if auto else name
+        for name, auto in zip(table["detector"], table["auto"], strict=True)))
+    return [
+        Heading("Error kinds"),
+        Paragraph(
+            "Curation judged by the policy it produces, per kind of recording error "
+            "(demoscrub.experiments.error_kinds.error_kind_table; docs/benchmark.md describes "
+            "the kinds), on the small sets (720 training demonstrations) because its trainings "
+            f"are full derivations. Each kind alone and, with several, all of a regime's kinds "
+            f"mixed, at {shares} misleading, scored by {detectors}. Algorithm 1 removes at the "
+            f"alpha auto chose (the others: {PAPER_ALPHA:.2f}) and the policy is derived again "
+            "on what is kept; the oracle's policy is derived without exactly the misleading "
+            "demonstrations."
+        ),
+        Table(error_kind_rows(table), "AUROC and average precision of each detector's scores "
+              "for the misleading demonstrations; auroc_length_controlled: the AUROC within "
+              "groups of equal episode length (0.5 for a score that only sees length); "
+              "n_removed, and the precision and recall of the removal; test PCR (%) before, "
+              "after and for the oracle; gap_recovered = (after - before) / (oracle - before), "
+              f"'–' when the oracle is within {LEAST_GAP:g} PCR points of before; recall_<kind>: "
+              f"the share of that kind's misleading demonstrations removed, in a mixture. All "
+              f"columns, unformatted: {ERROR_KINDS_CSV}."),
+        Picture(ERROR_KINDS_FIGURE, "The error-kind study per regime: AUROC of each detector "
+                "(dashed: chance), and the share of the PCR gap recovered (1: the oracle, 0: "
+                "the corrupted set; no bar: the gap is too small to share)."),
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -671,39 +728,52 @@ def render_html(blocks: Sequence[Block], images: Mapping[str, bytes]) -> str:
 # The shell: files
 
 
+def _png(figure: Figure) -> bytes:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=FIGURE_DPI)
+    return buffer.getvalue()
+
+
 def render_figures(result: RegimeResult) -> dict[str, bytes]:
     """Every figure of one regime's results as PNG bytes, by picture name."""
-    images = {}
-    for name, draw, _ in FIGURES:
-        buffer = io.BytesIO()
-        draw(result).savefig(buffer, format="png", dpi=FIGURE_DPI)
-        images[figure_name(name, result.regime)] = buffer.getvalue()
-    return images
+    return {figure_name(name, result.regime): _png(draw(result)) for name, draw, _ in FIGURES}
 
 
 def write_report(
     out_dir: str | Path, results: Results, meta: Mapping,
     images: Mapping[str, bytes], detector_table: pd.DataFrame | None = None,
+    error_kind_table: pd.DataFrame | None = None,
 ) -> list[Path]:
-    """Write ``report.md``, ``report.html``, ``results.json`` and ``figures/*.png`` (``images``,
-    from :func:`render_figures`) into ``out_dir``, each file atomically; return their paths."""
+    """Write ``report.md``, ``report.html``, ``results.json``, ``figures/*.png`` (``images``,
+    from :func:`render_figures`, and the studies' figures) and, with the error-kind study,
+    ``error_kinds.csv`` into ``out_dir``, all or nothing; return their paths."""
     out_dir = Path(out_dir)
-    written = []
+    images = dict(images)
     if detector_table is not None:
-        buffer = io.BytesIO()
-        figures.detectors_figure(detector_table).savefig(buffer, format="png", dpi=FIGURE_DPI)
-        images = {**images, DETECTORS_FIGURE: buffer.getvalue()}
-    for name, data in images.items():
-        path = out_dir / "figures" / f"{name}.png"
-        with atomic_path(path) as tmp:
-            tmp.write_bytes(data)
-        written.append(path)
-    blocks = build_page(results, meta, detector_table)
-    write_text(out_dir / "report.md", render_markdown(blocks))
-    write_text(out_dir / "report.html", render_html(blocks, images))
+        images[DETECTORS_FIGURE] = _png(figures.detectors_figure(detector_table))
+    if error_kind_table is not None:
+        images[ERROR_KINDS_FIGURE] = _png(figures.error_kinds_figure(error_kind_table))
+    blocks = build_page(results, meta, detector_table, error_kind_table)
     payload = {"meta": meta, "headline": headline_json(results), "regimes": results}
     if detector_table is not None:
         payload["detector_table"] = detector_table
-    compact = json.dumps(jsonable(payload), separators=(",", ":"))
-    write_text(out_dir / "results.json", compact + "\n")
-    return [*written, out_dir / "report.md", out_dir / "report.html", out_dir / "results.json"]
+    if error_kind_table is not None:
+        payload["error_kind_table"] = error_kind_table
+    texts = {
+        out_dir / "report.md": render_markdown(blocks),
+        out_dir / "report.html": render_html(blocks, images),
+        out_dir / "results.json": json.dumps(jsonable(payload), separators=(",", ":")) + "\n",
+    }
+    written = []
+    with all_or_nothing() as staging:
+        for name, data in images.items():
+            path = out_dir / "figures" / f"{name}.png"
+            staging.file(path).write_bytes(data)
+            written.append(path)
+        if error_kind_table is not None:
+            path = out_dir / ERROR_KINDS_CSV
+            error_kind_table.to_csv(staging.file(path), index=False)
+            written.append(path)
+        for path, text in texts.items():
+            staging.file(path).write_text(text)
+    return [*written, *texts]
