@@ -19,7 +19,7 @@ LAYERS = {
     0: ("errors",),
     1: ("atomic", "progress", "serial"),
     2: ("data", "nao", "handling", "metrics"),
-    3: ("influence",),
+    3: ("influence", "valuation"),
     4: ("policies",),
     5: ("detectors",),
     6: ("pipeline",),

@@ -11,6 +11,8 @@ and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
 row's own (:mod:`demoscrub.detectors.pooled`).
 ``kinematic``: for the Nao imitation layout, how far the recorded angles' forward kinematics,
 seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
+``knn-shapley``: each demonstration's exact Shapley value for a k-NN policy on the reference set,
+policy-free (:mod:`demoscrub.detectors.knn`).
 ``auto`` (the default): the candidate and the alpha whose removal gives the lowest loss on a
 held-out part of the reference set, removing as little as that evidence allows
 (:mod:`demoscrub.detectors.select`). docs/detectors.md compares them.
@@ -24,6 +26,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Detector, Scores
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
 from demoscrub.detectors.kinematic import KinematicOptions, kinematic
+from demoscrub.detectors.knn import KnnShapleyOptions, knn_shapley
 from demoscrub.detectors.paper import PaperOptions, paper
 from demoscrub.detectors.pooled import cv_combined, cv_episode
 from demoscrub.detectors.refit import RefitOptions, refit_residual
@@ -42,6 +45,7 @@ DETECTORS: dict[str, Detector] = {
         Detector("cv-episode", cv_episode, CrossvalOptions, "held-out loss pooled per episode"),
         Detector("cv-combined", cv_combined, CrossvalOptions, "row or episode beyond tolerance"),
         Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
+        Detector("knn-shapley", knn_shapley, KnnShapleyOptions, "exact Shapley value, k-NN policy"),
         Detector("auto", auto, AutoOptions, "chosen on a held-out part of the reference set"),
     )
 }
