@@ -13,11 +13,26 @@ import time
 
 from demoscrub.atomic import atomic_path
 from demoscrub.experiments.error_kinds import STUDY_DETECTORS, error_kind_table
-from demoscrub.experiments.generator import ERROR_KINDS, MISLEADING_SHARES, REGIMES
+from demoscrub.experiments.generator import DEFAULT_REGIMES, ERROR_KINDS, MISLEADING_SHARES, REGIMES
 
-COLUMNS = ["regime", "errors", "share", "detector", "alpha", "auroc", "auroc_length_controlled",
-           "n_misleading", "n_removed", "precision", "recall", "pcr_before", "pcr_after",
-           "pcr_oracle", "gap_recovered", "seconds"]
+COLUMNS = [
+    "regime",
+    "errors",
+    "share",
+    "detector",
+    "alpha",
+    "auroc",
+    "auroc_length_controlled",
+    "n_misleading",
+    "n_removed",
+    "precision",
+    "recall",
+    "pcr_before",
+    "pcr_after",
+    "pcr_oracle",
+    "gap_recovered",
+    "seconds",
+]
 
 
 def cell(value) -> str:
@@ -31,24 +46,34 @@ def main() -> None:
     parser.add_argument("--full", action="store_true", help="the paper's sizes (7200 training)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy", default="nao-imitation")
-    parser.add_argument("--regimes", nargs="+", default=list(REGIMES), choices=REGIMES)
+    parser.add_argument("--regimes", nargs="+", default=list(DEFAULT_REGIMES), choices=REGIMES)
     parser.add_argument("--kinds", nargs="+", default=list(ERROR_KINDS), choices=ERROR_KINDS)
-    parser.add_argument("--shares", nargs="+", type=float, default=[0.08, 0.32],
-                        choices=MISLEADING_SHARES)
+    parser.add_argument(
+        "--shares", nargs="+", type=float, default=[0.08, 0.32], choices=MISLEADING_SHARES
+    )
     parser.add_argument("--detectors", nargs="+", default=list(STUDY_DETECTORS))
     parser.add_argument("--no-mixed", action="store_true", help="skip the mixture of all kinds")
     parser.add_argument("--csv", help="also write the table to this CSV file")
     args = parser.parse_args()
     start = time.perf_counter()
     table = error_kind_table(
-        args.regimes, args.kinds, args.shares, args.detectors, mixed=not args.no_mixed,
-        small=not args.full, seed=args.seed, policy=args.policy, quiet=False,
+        args.regimes,
+        args.kinds,
+        args.shares,
+        args.detectors,
+        mixed=not args.no_mixed,
+        small=not args.full,
+        seed=args.seed,
+        policy=args.policy,
+        quiet=False,
     )
     if args.csv:
         with atomic_path(args.csv) as tmp:
             table.to_csv(tmp, index=False)
-    print(f"{'full' if args.full else 'small'} sets, policy {args.policy}, seed {args.seed}, "
-          f"{time.perf_counter() - start:.0f} s")
+    print(
+        f"{'full' if args.full else 'small'} sets, policy {args.policy}, seed {args.seed}, "
+        f"{time.perf_counter() - start:.0f} s"
+    )
     print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))
     for row in table[COLUMNS].itertuples(False):
         print("| " + " | ".join(cell(v) for v in row) + " |")

@@ -12,6 +12,7 @@ import click
 from demoscrub.detectors.registry import DEFAULT_DETECTOR
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.generator import (
+    DEFAULT_REGIMES,
     ERROR_KINDS,
     REGIMES,
     check_errors,
@@ -33,7 +34,8 @@ def benchmark() -> None:
               help="Folder to write into; each regime gets a subfolder (DIR/iid, DIR/sessions).")
 @click.option("--regime", type=click.Choice([*REGIMES, "both"]), default="both", show_default=True,
               help="iid: every demonstration independent; sessions: recorded in sessions, "
-              "reference and test sets with other performers.")
+              "reference and test sets with other performers; mocap: real human motion capture "
+              "(pybullet's clips) recorded in sessions; both: iid and sessions.")
 @click.option("--small", is_flag=True, help="720 training, 240 reference and 240 test "
               "demonstrations instead of the paper's 7200, 2292 and 2214.")
 @click.option("--seed", default=0, show_default=True, help="Seed of every random choice.")
@@ -48,7 +50,7 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
     angles; clean and 2-32 % misleading training sets, a teacher's reference and test sets."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DemoscrubError(f"--out {out_dir}: exists and is not a folder")
-    regimes = REGIMES if regime == "both" else (regime,)
+    regimes = DEFAULT_REGIMES if regime == "both" else (regime,)
     kinds = tuple(kind.strip() for kind in errors.split(",") if kind.strip())
     try:
         for name in regimes:
@@ -75,7 +77,7 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
 @click.option("--seed", default=0, show_default=True,
               help="Seed of the benchmark and of every random choice of the experiments.")
 @click.option("--regime", type=click.Choice([*REGIMES, "both"]), default="both",
-              show_default=True, help="Which recording regime(s) to run.")
+              show_default=True, help="Which recording regime(s) to run (both: iid and sessions).")
 @click.option("--policy", default=NaoImitationPolicy.name, show_default=True,
               help="Policy to derive (nao-imitation, mlp, convnet, linear).")
 @click.option("--detector", default=DEFAULT_DETECTOR, show_default=True,
@@ -100,7 +102,7 @@ def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, d
     from demoscrub.report import reproduce as run
     from demoscrub.report.pages import jsonable
 
-    regimes = REGIMES if regime == "both" else (regime,)
+    regimes = DEFAULT_REGIMES if regime == "both" else (regime,)
     kinds = None
     if errors is not None:
         try:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from demoscrub.detectors.registry import DEFAULT_DETECTOR, DETECTORS
 from demoscrub.errors import DemoscrubError, check_choice
-from demoscrub.experiments.generator import REGIMES
+from demoscrub.experiments.generator import DEFAULT_REGIMES, REGIMES
 from demoscrub.experiments.paper import FULL, QUICK
 from demoscrub.experiments.reproduce import check_error_kinds, run_regimes
 from demoscrub.policies.models import POLICIES
@@ -24,7 +24,7 @@ __all__ = ["headline_json", "headline_text", "reproduce", "write_report"]
 def reproduce(
     out_dir: str | Path,
     *,
-    regimes: Sequence[str] = REGIMES,
+    regimes: Sequence[str] = DEFAULT_REGIMES,
     quick: bool = False,
     seed: int = 0,
     policy: str = NaoImitationPolicy.name,
