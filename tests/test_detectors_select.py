@@ -7,7 +7,7 @@ import numpy as np
 from conftest import make_sets
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.select import auto, choose, split_reference
+from demoscrub.detectors.select import auto, choose, split_reference, standard_error
 from demoscrub.pipeline import clean, fit_policy
 
 
@@ -32,6 +32,33 @@ def test_choose_takes_the_fewest_removals_within_one_standard_error_of_the_best(
     assert choose(losses, removed) == (1,)
     losses[(1,)] = base + 0.2
     assert choose(losses, removed) == (1, 2, 3)
+
+
+def test_the_standard_error_is_clustered_by_validation_episode():
+    rng = np.random.default_rng(1)
+    difference = rng.normal(size=60)
+    rows = difference.std(ddof=1) / np.sqrt(60)
+    # One row per cluster: the cluster-robust error is exactly the row-level one.
+    assert np.isclose(standard_error(difference, np.arange(60)), rows)
+    assert standard_error(difference, None) == rows
+    # Clusters whose rows err together: the error is that of the cluster means, not sqrt(rows).
+    shared = np.repeat(rng.normal(size=6), 10)
+    clusters = np.repeat(np.arange(6), 10)
+    means = shared.reshape(6, 10).mean(axis=1)
+    assert np.isclose(standard_error(shared, clusters), means.std(ddof=1) / np.sqrt(6))
+    assert standard_error(shared, clusters) > 2 * standard_error(shared, None)
+
+
+def test_a_choice_within_the_clustered_error_removes_less():
+    """Removing 3 looks better row by row, but its gain is one cluster's: within the clustered
+    error, the smaller removal is chosen."""
+    base = np.ones(40)
+    gain = np.zeros(40)
+    gain[:10] = 0.5  # all of the gain in one validation episode
+    losses = {(): base, (1, 2, 3): base - gain}
+    removed = {(): 0, (1, 2, 3): 3}
+    assert choose(losses, removed) == (1, 2, 3)
+    assert choose(losses, removed, np.repeat(np.arange(4), 10)) == ()
 
 
 def small_linear_task(bad_episodes=(2, 7), seed=0):

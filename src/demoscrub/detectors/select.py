@@ -18,7 +18,9 @@ nothing fitted to any benchmark:
 4. The choice is the proposal that removes the fewest demonstrations among those whose validation
    loss is within one standard error (of the paired per-demonstration differences) of the best:
    removing a demonstration has to earn its place, so a teacher loses as little as the evidence
-   allows.
+   allows. The error is clustered by validation episode when there are enough of them: the frames
+   of one episode err together, and on the benchmark's clean sets a re-fit without 2 random
+   demonstrations moved the validation loss by 1-3 row-level standard errors.
 """
 
 from __future__ import annotations
@@ -103,6 +105,14 @@ def split_reference(reference: DemoSet, share: float, seed: int) -> tuple[DemoSe
     return reference.subset(~validation), reference.subset(validation)
 
 
+def validation_clusters(validation: DemoSet) -> np.ndarray | None:
+    """The validation episodes as clusters of the standard error, when there are at least
+    :data:`MIN_VALIDATION` of them; otherwise None (rows taken as independent)."""
+    if validation.episodes is None or len(np.unique(validation.episodes)) < MIN_VALIDATION:
+        return None
+    return validation.episodes
+
+
 def removal(scores: np.ndarray, alpha: float, labels: np.ndarray | None) -> np.ndarray:
     """Boolean mask of the rows Algorithm 1 at ``alpha`` removes (whole groups with labels)."""
     return ~handle_groups(scores, labels, "algorithm1", alpha)[1]
@@ -153,15 +163,35 @@ def _validation_losses(policy, train, keep, validation, options, l2) -> np.ndarr
     )
 
 
-def choose(losses: dict[tuple, np.ndarray], removed: dict[tuple, int]) -> tuple:
+def standard_error(difference: np.ndarray, clusters: np.ndarray | None) -> float:
+    """Standard error of the mean of ``difference``, cluster-robust over ``clusters`` (the
+    validation episodes: frames of one episode err together, and treating them as independent
+    would make a re-fit's noise look like evidence)."""
+    n = len(difference)
+    if n < 2:
+        return 0.0
+    if clusters is None:
+        return float(difference.std(ddof=1) / np.sqrt(n))
+    _, index = np.unique(clusters, return_inverse=True)
+    g = index.max() + 1
+    if g < 2:
+        return float(difference.std(ddof=1) / np.sqrt(n))
+    residual = np.bincount(index, weights=difference - difference.mean(), minlength=g)
+    return float(np.sqrt(g / (g - 1) * (residual**2).sum()) / n)
+
+
+def choose(
+    losses: dict[tuple, np.ndarray],
+    removed: dict[tuple, int],
+    clusters: np.ndarray | None = None,
+) -> tuple:
     """The proposal removing the fewest rows among those within one standard error of the best
-    mean validation loss (paired differences)."""
+    mean validation loss (paired differences, clustered by ``clusters``)."""
     best = min(losses, key=lambda key: losses[key].mean())
     within = []
     for key, values in losses.items():
         difference = values - losses[best]
-        error = difference.std(ddof=1) / np.sqrt(len(difference)) if len(difference) > 1 else 0
-        if difference.mean() <= error:
+        if difference.mean() <= standard_error(difference, clusters):
             within.append(key)
     return min(within, key=lambda key: (removed[key], losses[key].mean()))
 
@@ -221,7 +251,7 @@ def auto(
             losses[key] = _validation_losses(policy, train, ~mask, validation, options, l2)
             bar.advance()
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
-    chosen_key = choose(losses, removed)
+    chosen_key = choose(losses, removed, validation_clusters(validation))
     name, alpha = proposals[chosen_key][0]
     if name == "none":
         # Nothing earns its removal: report the best detector's scores, handled at alpha 1.
