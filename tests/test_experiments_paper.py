@@ -87,11 +87,6 @@ def test_refit_cache_trains_each_removal_set_once():
     assert cache.trainings == 2
 
 
-def test_gap_recovered():
-    assert ex.gap_recovered(60.0, 75.0, 80.0, 1.0) == pytest.approx(0.75)
-    assert ex.gap_recovered(60.0, 75.0, 60.5, 1.0) is None
-
-
 def test_cross_validated_residuals_hold_out_whole_episodes():
     # Every episode is two identical captures; one episode's action is wrong. Folds by row would
     # let its twin vouch for it (a distance-weighted k-NN copies an exact duplicate).

@@ -89,3 +89,16 @@ def detection_quality(
         n_removed=len(removed),
         n_misleading_removed=hit,
     )
+
+
+def gap_recovered(
+    before: float, after: float, oracle: float, least_gap: float, higher_is_better: bool = True
+) -> float | None:
+    """Share of the oracle's advantage over ``before`` that ``after`` recovers:
+    (after - before) / (oracle - before). None when the oracle is not better than ``before`` by
+    at least ``least_gap`` (the errors cost nothing the test set can show, or the oracle is worse):
+    there is nothing to recover."""
+    gap = oracle - before
+    if (gap if higher_is_better else -gap) < least_gap:
+        return None
+    return float((after - before) / gap)

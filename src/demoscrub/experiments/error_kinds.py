@@ -22,7 +22,7 @@ from sklearn.metrics import roc_auc_score
 from demoscrub.detectors.registry import detect
 from demoscrub.experiments.generator import ERROR_KINDS, check_errors, generate_benchmark
 from demoscrub.handling import algorithm1
-from demoscrub.metrics import detection_quality, pcr
+from demoscrub.metrics import detection_quality, gap_recovered, pcr
 from demoscrub.policies.fit import fit_policy
 from demoscrub.progress import progress_bar
 
@@ -45,12 +45,6 @@ def length_controlled_auroc(suspicion, misleading, episodes) -> float | None:
             total += roc_auc_score(bad, suspicion[group]) * bad.sum()
             weight += int(bad.sum())
     return total / weight if weight else None
-
-
-def gap_recovered(before: float, after: float, oracle: float) -> float | None:
-    """(after - before) / (oracle - before); None when the gap is below :data:`LEAST_GAP`."""
-    gap = oracle - before
-    return None if abs(gap) < LEAST_GAP else float((after - before) / gap)
 
 
 def study_rows(
@@ -111,7 +105,7 @@ def study_rows(
                 "pcr_before": before,
                 "pcr_after": after,
                 "pcr_oracle": best,
-                "gap_recovered": gap_recovered(before, after, best),
+                "gap_recovered": gap_recovered(before, after, best, LEAST_GAP),
                 "seconds": seconds,
                 "derive_seconds": derive_seconds,
             }

@@ -75,6 +75,7 @@ from demoscrub.metrics import (
     covariate_shift_auc,
     detection_quality,
     euclidean_errors,
+    gap_recovered,
     pcr,
 )
 from demoscrub.pipeline import compute_influence
@@ -204,15 +205,6 @@ def training_sets(bench: NaoBenchmark) -> dict[str, TrainingSet]:
                                 labels["misleading"].to_numpy() == 1,
                                 labels["angle_error"].to_numpy())
     return sets
-
-
-def gap_recovered(before: float, after: float, oracle: float, least_gap: float) -> float | None:
-    """Share of the oracle's advantage over ``before`` that ``after`` recovers (None when the gap
-    is smaller than ``least_gap``: nothing to recover)."""
-    gap = oracle - before
-    if abs(gap) < least_gap:
-        return None
-    return float((after - before) / gap)
 
 
 def alpha_sweep(
@@ -482,7 +474,9 @@ def set_result(
                               handling.r_after),
         oracle=oracle.outcome(len(stages.oracle_rows)),
         gap_recovered_pcr=gap_recovered(before.pcr, after.pcr, oracle.pcr, 1.0),
-        gap_recovered_mse=gap_recovered(before.mse, after.mse, oracle.mse, 1e-3),
+        gap_recovered_mse=gap_recovered(
+            before.mse, after.mse, oracle.mse, 1e-3, higher_is_better=False
+        ),
         detection=detection_quality(-influence, ts.misleading, handling.removed),
         test_errors_lower=float(np.mean(after.errors < before.errors)),
         influence_diagnostics=_plain_diagnostics(diagnostics),
