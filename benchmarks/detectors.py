@@ -26,7 +26,7 @@ from demoscrub.experiments.detection import (
     influence_explanation,
     synthetic_table,
 )
-from demoscrub.experiments.generator import MISLEADING_SHARES, REGIMES
+from demoscrub.experiments.generator import DEFAULT_REGIMES, MISLEADING_SHARES, REGIMES
 from demoscrub.report.figures import detectors_figure
 
 
@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--small", action="store_true", help="720-demonstration sets")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy", default="nao-imitation")
-    parser.add_argument("--regimes", nargs="+", default=list(REGIMES), choices=REGIMES)
+    parser.add_argument("--regimes", nargs="+", default=list(DEFAULT_REGIMES), choices=REGIMES)
     parser.add_argument("--shares", nargs="+", type=float, default=[0.08, 0.32],
                         choices=(0.0, *MISLEADING_SHARES), help="0: the clean training set")
     parser.add_argument("--detectors", nargs="+", default=list(STUDY_DETECTORS))

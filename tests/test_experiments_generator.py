@@ -29,6 +29,7 @@ from demoscrub.experiments.behaviours import (
 from demoscrub.experiments.generator import (
     ACTION_NAMES,
     CARELESS_ERROR_STD,
+    DEFAULT_REGIMES,
     ERROR_KINDS,
     FRAMES_PER_EPISODE,
     LAG_FRAMES,
@@ -450,7 +451,7 @@ def digest(bench):
     return h.hexdigest()[:16]
 
 
-@pytest.mark.parametrize("regime", REGIMES)
+@pytest.mark.parametrize("regime", DEFAULT_REGIMES)
 def test_the_default_benchmark_is_the_one_from_before_the_error_kinds(small, regime):
     assert digest(small[regime]) == DEFAULT_DIGESTS[regime]
     assert small[regime].errors == ("glitch",)
