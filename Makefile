@@ -18,7 +18,7 @@ TORCH_INDEX ?=
 TORCH_FROM := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX),)
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
-	$(BIN)/pip install --quiet -e '.[dev,nao,pose]'
+	$(BIN)/pip install --quiet -e '.[dev,nao,pose,mocap]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -46,9 +46,9 @@ $(MIN_STAMP): pyproject.toml .ci/min_requirements.py
 	$(PYTHON) -m venv $(MIN_VENV)
 	$(MIN_BIN)/pip install --quiet --upgrade pip
 	$(MIN_BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
-	$(MIN_BIN)/python .ci/min_requirements.py --extra dev --extra nao --extra pose \
+	$(MIN_BIN)/python .ci/min_requirements.py --extra dev --extra nao --extra pose --extra mocap \
 		> $(MIN_VENV)/constraints.txt
-	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose]'
+	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose,mocap]'
 	$(MIN_BIN)/pip check
 	touch $(MIN_STAMP)
 

@@ -191,7 +191,7 @@ def motions_folder() -> Path:
         import pybullet_data
     except ImportError:
         raise DemoscrubError("the mocap regime reads the motion clips of the pybullet package, "
-                             "which is not installed: pip install 'pybullet>=3.2.6'") from None
+                             "which is not installed: pip install 'demoscrub[mocap]'") from None
     return Path(pybullet_data.getDataPath()) / "data" / "motions"
 
 
