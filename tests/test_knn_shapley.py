@@ -226,3 +226,28 @@ def test_the_command_line_writes_knn_shapley_scores(tmp_path):
     frame = pd.read_csv(tmp_path / "scores.csv")
     assert len(frame) == 200 and (frame["negative"] == (frame["score"] < 0)).all()
     assert roc_auc_score(np.isin(frame["row"], bad), -frame["score"]) > 0.95
+
+
+def test_neighbours_on_the_command_line_is_the_k_of_the_valued_policy(tmp_path):
+    train, ref, _ = make_sets(n_train=120, n_ref=40, bad_frac=0.1, seed=3)
+    write_demoset(train, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+
+    def influence(*extra):
+        out = tmp_path / f"scores{len(extra)}{'-'.join(extra)}.csv"
+        args = ["influence", str(tmp_path / "train.csv"), str(tmp_path / "ref.csv"),
+                "--policy", "linear", "--out", str(out), "-q", *extra]
+        return CliRunner().invoke(cli, args), out
+
+    result, out = influence("--detector", "knn-shapley", "--neighbours", "1")
+    assert result.exit_code == 0, result.output
+    policy, _ = fit_policy(train, "linear")
+    expected = detect("knn-shapley", policy, train, ref, k=1).score
+    np.testing.assert_allclose(pd.read_csv(out)["score"], expected, rtol=0, atol=1e-12)
+    assert not np.allclose(expected, detect("knn-shapley", policy, train, ref).score)
+    refused, out = influence("--detector", "residual", "--neighbours", "3")
+    assert refused.exit_code == 2
+    assert refused.output.strip().splitlines() == [
+        "demoscrub: error: --neighbours does not apply to --detector residual"
+    ]
+    assert not out.exists()

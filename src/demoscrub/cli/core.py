@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 
 import click
 import numpy as np
@@ -112,11 +113,25 @@ def influence_options(f):
         show_default=True,
         help="H of eq. 10: the exact Hessian or the Gauss-Newton matrix.",
     )(f)
+    f = click.option(
+        "--neighbours",
+        type=click.IntRange(min=1),
+        default=None,
+        help="--detector knn-shapley: K of the k-NN policy whose Shapley values are computed "
+        "(default 5).",
+    )(f)
     return f
 
 
-#: Command-line options that become fields of the detector's options dataclass.
-DETECTOR_OPTIONS = ("curvature", "solver", "damping", "batch_size", "device")
+#: Command-line options that become fields of the detector's options dataclass (by field name).
+DETECTOR_OPTIONS = {
+    "curvature": "curvature",
+    "solver": "solver",
+    "damping": "damping",
+    "batch_size": "batch_size",
+    "device": "device",
+    "neighbours": "k",
+}
 
 
 def detector_options(detector: str) -> dict:
@@ -126,11 +141,17 @@ def detector_options(detector: str) -> dict:
 
     ctx = click.get_current_context()
     given = {
-        name: ctx.params[name]
-        for name in DETECTOR_OPTIONS
+        field: ctx.params[name]
+        for name, field in DETECTOR_OPTIONS.items()
         if name in ctx.params
         and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
     }
+    known = {f.name for f in fields(get_detector(detector).options)}
+    for name, field in DETECTOR_OPTIONS.items():
+        if name != field and field in given and field not in known:
+            raise DemoscrubError(
+                f"--{name.replace('_', '-')} does not apply to --detector {detector}"
+            )
     get_detector(detector).make_options(given)
     return given
 
@@ -310,6 +331,7 @@ def influence(
     solver,
     damping,
     batch_size,
+    neighbours,
     seed,
     as_json,
     quiet,
@@ -533,6 +555,7 @@ def clean(
     solver,
     damping,
     batch_size,
+    neighbours,
     seed,
     as_json,
     quiet,
