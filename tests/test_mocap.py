@@ -151,7 +151,7 @@ def test_a_damaged_clip_is_refused_with_its_reason(tmp_path, text, message):
 
 def test_without_pybullet_the_regime_names_the_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "pybullet_data", None)
-    with pytest.raises(DemoscrubError, match=r"pip install 'pybullet>=") as caught:
+    with pytest.raises(DemoscrubError, match=r"pip install 'demoscrub\[mocap\]'") as caught:
         generate_benchmark("mocap", small=True)
     assert "\n" not in str(caught.value)
 
