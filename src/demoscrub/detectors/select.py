@@ -19,8 +19,9 @@ nothing fitted to any benchmark:
    loss is within one standard error (of the paired per-demonstration differences) of the best:
    removing a demonstration has to earn its place, so a teacher loses as little as the evidence
    allows. The error is clustered by validation episode when there are enough of them: the frames
-   of one episode err together, and on the benchmark's clean sets a re-fit without 2 random
-   demonstrations moved the validation loss by 1-3 row-level standard errors.
+   of one episode err together, and on the benchmark's small clean ``sessions`` set (seed 0) a
+   re-fit without 2 random demonstrations moved the validation loss by 1-3 row-level standard
+   errors.
 """
 
 from __future__ import annotations
