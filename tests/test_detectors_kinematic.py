@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.kinematic import _project, kinematic, limb_directions, misfit
+from demoscrub.detectors.kinematic import (
+    _jacobian,
+    _project,
+    kinematic,
+    limb_directions,
+    misfit,
+)
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.behaviours import sample_behaviours, sample_poses
 from demoscrub.policies.nao_imitation import ACTION_NAMES, STATE_NAMES
@@ -24,7 +30,7 @@ def exact_keypoints(angles: np.ndarray, seed: int = 0) -> np.ndarray:
             *rng.normal(0, 0.15, 3), *rng.uniform(200, 400, 2),
             np.log(rng.uniform(60, 90)), np.log(rng.uniform(90, 130)), np.log(rng.uniform(80, 110)),
         ], dtype=torch.float64)
-        rows.append(_project(params, limb).numpy())
+        rows.append(_project(params[None], limb[None])[0].numpy())
     return np.array(rows)
 
 
@@ -60,3 +66,21 @@ def test_another_layout_is_refused_naming_the_one_needed():
     train = DemoSet(np.zeros((4, 2)), np.zeros((4, 1)))
     with pytest.raises(DemoscrubError, match="Nao imitation layout"):
         kinematic(None, train, train)
+
+
+def test_the_closed_form_jacobian_is_the_projections_derivative():
+    # Levenberg-Marquardt steps on the closed form; autograd of the projection, row by row, is
+    # the reference it must equal.
+    rng = np.random.default_rng(3)
+    angles = sample_poses(sample_behaviours(5, rng), rng)[:5]
+    limbs = torch.as_tensor(limb_directions(angles))
+    params = torch.as_tensor(np.column_stack([
+        rng.normal(0, 0.6, (5, 3)), rng.uniform(200, 400, (5, 2)), rng.normal(4.5, 0.2, (5, 3)),
+    ]))
+    params[0, :3] = 0.0  # the fit's first start: no turn at all
+    jacobian = _jacobian(params, limbs)
+    for n in range(5):
+        expected = torch.autograd.functional.jacobian(
+            lambda p, n=n: _project(p[None], limbs[n : n + 1])[0], params[n]
+        )
+        torch.testing.assert_close(jacobian[n], expected, rtol=1e-10, atol=1e-8)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch.func import jacfwd, vmap
+from torch.func import jvp, vmap
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
@@ -35,9 +35,6 @@ from demoscrub.policies.nao_imitation import ACTION_NAMES, STATE_NAMES
 
 #: Coordinates observed minus camera and body numbers fitted.
 RESIDUAL_DOF = 12 - 8
-#: Image axes (right, down) and depth in the performer's frame (x towards the camera, y to the
-#: performer's left, z up) for a camera facing the performer: the performer's left is on the right.
-FACING = torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]], dtype=torch.float64)
 
 
 @dataclass(frozen=True)
@@ -64,59 +61,120 @@ def limb_directions(angles: np.ndarray) -> np.ndarray:
     return limbs / np.linalg.norm(limbs, axis=-1, keepdims=True)
 
 
-def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
-    angle = torch.sqrt((axis_angle**2).sum() + 1e-24)
-    k = axis_angle / angle
-    cross = torch.stack([
-        torch.stack([torch.zeros(()), -k[2], k[1]]),
-        torch.stack([k[2], torch.zeros(()), -k[0]]),
-        torch.stack([-k[1], k[0], torch.zeros(())]),
-    ]).to(axis_angle.dtype)
-    return torch.eye(3, dtype=axis_angle.dtype) + torch.sin(angle) * cross + (
-        1 - torch.cos(angle)
-    ) * cross @ cross
+def _rotation_t(axis_angle: torch.Tensor) -> torch.Tensor:
+    """R^T [N, 3, 3] of the rotations by axis-angles [N, 3] (Rodrigues, entry by entry)."""
+    angle = torch.sqrt((axis_angle**2).sum(-1) + 1e-24)[:, None, None]
+    k = axis_angle / angle[:, :, 0]
+    zero = torch.zeros_like(k[:, 0])
+    skew = torch.stack([
+        torch.stack([zero, -k[:, 2], k[:, 1]], -1),
+        torch.stack([k[:, 2], zero, -k[:, 0]], -1),
+        torch.stack([-k[:, 1], k[:, 0], zero], -1),
+    ], 1)
+    # skew @ skew = k k^T - (k . k) I, and R^T = I - sin skew + (1 - cos) skew @ skew.
+    eye = torch.eye(3, dtype=axis_angle.dtype)
+    square = k[:, :, None] * k[:, None, :] - (k * k).sum(-1)[:, None, None] * eye
+    return eye - torch.sin(angle) * skew + (1 - torch.cos(angle)) * square
+
+
+def _points(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
+    """The performers' shoulders, elbows and wrists [N, 6, 3] (state order) in their own frame
+    (x towards the camera, y to the performer's left, z up), lengths exp(params[:, 5:8])."""
+    half, upper, fore = torch.exp(params[:, 5:8]).unbind(-1)
+    zero = torch.zeros_like(half)
+    offset = torch.stack([zero, half, zero], dim=-1)
+    left_elbow = offset + upper[:, None] * limbs[:, 0]
+    right_elbow = -offset + upper[:, None] * limbs[:, 2]
+    return torch.stack([
+        offset, -offset, left_elbow, right_elbow,
+        left_elbow + fore[:, None] * limbs[:, 1], right_elbow + fore[:, None] * limbs[:, 3],
+    ], dim=1)
+
+
+def _image(seen: torch.Tensor) -> torch.Tensor:
+    """Image coordinates [..., 6, 2] of points [..., 6, 3] turned into the camera's frame: a camera
+    facing the performer sees the performer's left (y) on its right, and up (z) as minus image y."""
+    return torch.stack([seen[..., 1], -seen[..., 2]], dim=-1)
 
 
 def _project(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
-    """The 12 state coordinates (LShoulder, RShoulder, LElbow, RElbow, LWrist, RWrist; x, y) of
-    one performer with lengths exp(params[5:8]) seen by camera (params[:3], params[3:5])."""
-    rotation = (FACING @ _rotation(params[:3]).T)[:2]
-    half, upper, fore = torch.exp(params[5:8])
-    offset = torch.stack([torch.zeros(()), half, torch.zeros(())]).to(params.dtype)
-    left_shoulder, right_shoulder = offset, -offset
-    left_elbow = left_shoulder + upper * limbs[0]
-    left_wrist = left_elbow + fore * limbs[1]
-    right_elbow = right_shoulder + upper * limbs[2]
-    right_wrist = right_elbow + fore * limbs[3]
-    points = torch.stack([left_shoulder, right_shoulder, left_elbow, right_elbow, left_wrist,
-                          right_wrist])
-    return (points @ rotation.T + params[3:5]).reshape(-1)
+    """The 12 state coordinates [N, 12] (LShoulder, RShoulder, LElbow, RElbow, LWrist, RWrist;
+    x, y) of performers with lengths exp(params[:, 5:8]) seen by weak-perspective cameras
+    (rotation params[:, :3], translation params[:, 3:5]); ``limbs`` [N, 4, 3] as
+    :func:`limb_directions` gives them."""
+    seen = _points(params, limbs) @ _rotation_t(params[:, :3]).transpose(1, 2)
+    return (_image(seen) + params[:, None, 3:5]).reshape(len(params), -1)
+
+
+_AXES = torch.eye(3, dtype=torch.float64)
+
+
+def _jacobian(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
+    """d _project / d params [N, 12, 8], in closed form but for R^T's derivative (forward mode):
+    per-row autodiff of the projection was most of the detector's time."""
+    axis = params[:, :3]
+    rotation_t = _rotation_t(axis)
+    d_rotation_t = vmap(lambda t: jvp(_rotation_t, (axis,), (t.expand_as(axis),))[1])(_AXES)
+    points = _points(params, limbs)
+    half, upper, fore = torch.exp(params[:, 5:8]).unbind(-1)
+    zero = torch.zeros_like(limbs[:, 0])
+    # Every point moves by half along +-y, the elbows and wrists by upper along the upper arm,
+    # the wrists by fore along the forearm.
+    side = torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]] * 3, dtype=params.dtype)
+    upper_arm = torch.stack([zero, zero, limbs[:, 0], limbs[:, 2], limbs[:, 0], limbs[:, 2]], 1)
+    forearm = torch.stack([zero, zero, zero, zero, limbs[:, 1], limbs[:, 3]], 1)
+    d_lengths = torch.stack([
+        half[:, None, None] * side, upper[:, None, None] * upper_arm, fore[:, None, None] * forearm,
+    ])  # [3, N, 6, 3]
+    turned = torch.cat([
+        points @ d_rotation_t.transpose(-1, -2),
+        d_lengths @ rotation_t.transpose(1, 2),
+    ])  # [6, N, 6, 3]: the three axis-angle numbers, then the three log lengths
+    d_image = _image(turned).reshape(6, len(params), 12)
+    shift = torch.eye(2, dtype=params.dtype).repeat(6, 1).expand(len(params), 12, 2)
+    return torch.cat([d_image[:3].permute(1, 2, 0), shift, d_image[3:].permute(1, 2, 0)], dim=-1)
+
+
+#: A fit has settled when a step lowers its cost by at most this share (or the damping is
+#: at its cap): the rest of the iterations would change the misfit by less than that.
+SETTLED = 1e-12
 
 
 def _fit(params, limbs, observed, iterations):
-    """Batched Levenberg-Marquardt from ``params``; returns the final squared residual norms."""
-    residual = vmap(lambda p, limb, obs: _project(p, limb) - obs)
-    jacobian = vmap(jacfwd(_project), in_dims=(0, 0))
+    """Batched Levenberg-Marquardt from ``params``; returns the final squared residual norms.
+
+    Settled fits leave the batch, so that the iterations cost what the slowest fits need.
+    """
+    final = torch.empty(len(observed), dtype=torch.float64)
+    rows = torch.arange(len(observed))
     damping = torch.full((len(observed),), 1e-3, dtype=torch.float64)
-    current = residual(params, limbs, observed)
+    current = _project(params, limbs) - observed
     cost = (current**2).sum(1)
     eye = torch.eye(8, dtype=torch.float64)
     for _ in range(iterations):
-        jac = jacobian(params, limbs)
+        if not len(rows):
+            break
+        jac = _jacobian(params, limbs)
         normal = jac.transpose(1, 2) @ jac
         scaled = normal + damping[:, None, None] * (
             torch.diagonal(normal, dim1=1, dim2=2)[:, :, None] * eye + 1e-9 * eye
         )
         step = torch.linalg.solve(scaled, -(jac.transpose(1, 2) @ current[:, :, None]))[..., 0]
         candidate = params + step
-        new = residual(candidate, limbs, observed)
+        new = _project(candidate, limbs) - observed
         new_cost = (new**2).sum(1)
         better = new_cost < cost
+        settled = (better & (cost - new_cost <= SETTLED * cost)) | (~better & (damping >= 1e9))
         params = torch.where(better[:, None], candidate, params)
         current = torch.where(better[:, None], new, current)
         cost = torch.where(better, new_cost, cost)
         damping = torch.where(better, damping / 3, damping * 4).clamp(1e-9, 1e9)
-    return cost
+        final[rows[settled]] = cost[settled]
+        going = ~settled
+        rows, params, limbs, observed = rows[going], params[going], limbs[going], observed[going]
+        current, cost, damping = current[going], cost[going], damping[going]
+    final[rows] = cost
+    return final
 
 
 #: Starting turns of the camera about the vertical axis (rad): the fit keeps the best of them.
