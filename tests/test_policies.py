@@ -10,8 +10,9 @@ import torch
 from conftest import make_sets
 
 from demoscrub.errors import DemoscrubError
+from demoscrub.influence.functional import FlatPolicy
 from demoscrub.pipeline import fit_policy
-from demoscrub.policies.derivation import derive_policy
+from demoscrub.policies.derivation import _newton_polish, _Objective, as_tensor, derive_policy
 from demoscrub.policies.io import TrainedPolicy, load_policy, save_policy
 from demoscrub.policies.limiting_filter import (
     LimitingFilter,
@@ -65,6 +66,47 @@ def test_the_newton_polish_only_ever_lowers_the_gradient_norm():
     assert plain_report.iterations < report.iterations
     assert report.grad_norm < 0.75 * plain_report.grad_norm
     assert report.train_loss <= plain_report.train_loss
+
+
+def test_the_polish_reaches_one_minimum_whatever_the_precision_and_batches_of_its_products():
+    # A Newton step is taken only if it lowers the float64 objective: float32 Hessian products
+    # change the steps, not the minimum they lead to, and batches only the order of a sum.
+    train, _, _ = make_sets(n_train=150, seed=8)
+    s, a = as_tensor(train.states), as_tensor(train.actions)
+    found = []
+    f32, f64 = torch.float32, torch.float64
+    for precision, batch_size in ((f64, None), (f64, 75), (f32, None)):
+        module = make_policy("mlp", train.state_dim, train.action_dim, seed=0, hidden=(8,))
+        derive_policy(module, s, a, l2=1e-4, max_iter=300, polish=False)
+        flat = FlatPolicy(module, l2=1e-4)
+        objective = _Objective(flat, 0.0)
+        _newton_polish(
+            objective, s, a, 1e-9, True, steps=8, precision=precision, batch_size=batch_size
+        )
+        theta = flat.theta()
+        assert objective.value_and_grad(theta, s, a)[1].norm() <= 1e-9
+        found.append(theta)
+    for theta in found[1:]:
+        torch.testing.assert_close(theta, found[0], rtol=0, atol=1e-6)
+
+
+def test_float32_lbfgs_reaches_the_float64_minimum_to_float32_precision():
+    # With a strong proximal term the objective has one minimum: both precisions must find it,
+    # and the policy comes back in float64 whatever precision the iterations ran in.
+    train, _, _ = make_sets(n_train=150, seed=9)
+    found = {}
+    for precision in (torch.float64, torch.float32):
+        module = make_policy("mlp", train.state_dim, train.action_dim, seed=0, hidden=(8,))
+        report = derive_policy(
+            module, train.states, train.actions, l2=1e-4, proximal=1.0, max_iter=500,
+            polish=False, precision=precision,
+        )
+        assert all(p.dtype == torch.float64 for p in module.parameters())
+        found[precision] = (FlatPolicy(module).theta(), report.train_loss)
+    theta64, loss64 = found[torch.float64]
+    theta32, loss32 = found[torch.float32]
+    torch.testing.assert_close(theta32, theta64, rtol=0, atol=1e-4)
+    assert abs(loss32 - loss64) <= 1e-5 * loss64
 
 
 def test_lbfgs_runs_exactly_the_iterations_it_is_given():

@@ -7,6 +7,7 @@ in float64, and stops on the gradient norm rather than a fixed epoch count.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass
 
@@ -54,6 +55,7 @@ def derive_policy(
     fit_normalisation: bool = True,
     polish: bool = True,
     proximal: float = 0.0,
+    precision: torch.dtype = torch.float64,
     quiet: bool = True,
 ) -> DerivationReport:
     """Train ``policy`` (a demoscrub :class:`Policy` or any module mapping a float64 state batch to
@@ -71,6 +73,11 @@ def derive_policy(
     that a leave-one-out refit from theta_hat with it is what the damped influence predicts. The
     report's ``train_loss`` is the mean training loss alone, its ``grad_norm`` that of the whole
     objective.
+
+    ``precision=torch.float32`` runs the L-BFGS iterations on a float32 copy of the policy, at
+    about half the cost of an iteration, and hands its parameters back in float64: enough for a
+    re-fit whose losses are all that is read, not for the minimum influence functions need
+    (the polish, when asked for, stays in float64).
     """
     start = time.perf_counter()
     s, a = as_tensor(states), as_tensor(actions)
@@ -82,7 +89,7 @@ def derive_policy(
         _least_squares(policy, s, a, l2, proximal)
         iterations = 1
     else:
-        iterations = _lbfgs(objective, s, a, max_iter, grad_tol, quiet)
+        iterations = _lbfgs_in(precision, objective, s, a, max_iter, grad_tol, quiet)
         if polish:
             iterations += _newton_polish(objective, s, a, grad_tol, quiet)
     theta = flat.theta()
@@ -151,6 +158,14 @@ def _least_squares(
         policy.core.bias.copy_(coef[:, -1])
 
 
+#: The most rows the Newton polish takes its Hessian products over in one batch, whose autograd
+#: graph every product of a step then reuses: on 10,000 key-joint demonstrations a product took 75
+#: instead of 125 ms (batches of 8192 rows rebuild the graph each time). Beyond it, batches of 8192
+#: rows bound the memory: 100,000 rows in one batch held 1.9x the memory of an L-BFGS evaluation,
+#: for 7 % less time a product.
+ONE_BATCH_ROWS = 2**16
+
+
 def _newton_polish(
     objective: _Objective,
     s: torch.Tensor,
@@ -159,29 +174,40 @@ def _newton_polish(
     quiet: bool,
     steps: int = 4,
     cg_iter: int = 50,
+    precision: torch.dtype = torch.float64,
+    batch_size: int | None = None,
 ) -> int:
     """Damped Newton steps (Levenberg-Marquardt on the exact Hessian, solved by CG) after L-BFGS.
 
     First-order methods stall far from the gradient tolerance on a network; near a minimum Newton
     steps converge quadratically, and a step is only taken when it lowers the objective. The
     proximal term's Hessian is proximal * I, so it joins the damping of the solve.
+
+    The Hessian products run in ``precision`` over batches of ``batch_size`` rows (None: one batch
+    up to :data:`ONE_BATCH_ROWS` rows). float32 products cost a third as much, but their CG makes
+    less progress in its ``cg_iter`` iterations on a near-flat Hessian, and the polish stops at a
+    larger gradient norm (benchmarks/README.md): float64 it is.
     """
     flat = objective.flat
     theta = flat.theta()
     value, grad = objective.value_and_grad(theta, s, a)
-    op = Curvature(flat, theta, s, a, "hessian")
-    mu = 1e-3 * max(abs(v) for v in extreme_eigenvalues(op.matvec, op.size, iters=15))
+    if batch_size is None:
+        batch_size = len(s) if len(s) <= ONE_BATCH_ROWS else 8192
+    op = _hessian(flat, theta, s, a, precision, batch_size)
+    top = extreme_eigenvalues(op.matvec, op.size, iters=15, dtype=precision)
+    mu = 1e-3 * max(abs(v) for v in top)
     taken = 0
     with progress_bar("polishing the minimum (Newton)", total=steps, quiet=quiet) as bar:
         for _ in range(steps):
             if grad.norm() <= grad_tol:
                 break
-            op = Curvature(flat, theta, s, a, "hessian")
+            op = _hessian(flat, theta, s, a, precision, batch_size)
             for _attempt in range(6):
                 step = solve_cg(
-                    op.matvec, grad, mu + objective.proximal, tol=1e-8, max_iter=cg_iter
+                    op.matvec, grad.to(precision), mu + objective.proximal, tol=1e-8,
+                    max_iter=cg_iter,
                 ).x
-                candidate = theta - step
+                candidate = theta - step.to(theta.dtype)
                 cand_value, cand_grad = objective.value_and_grad(candidate, s, a)
                 if cand_value <= value and cand_grad.norm() < grad.norm():
                     theta, value, grad = candidate, cand_value, cand_grad
@@ -195,6 +221,42 @@ def _newton_polish(
             bar.update(info=f"|grad| {grad.norm().item():.2g}")
     flat.load(theta)
     return taken
+
+
+def _hessian(
+    flat: FlatPolicy,
+    theta: torch.Tensor,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    precision: torch.dtype,
+    batch_size: int,
+) -> Curvature:
+    """The training loss's Hessian at ``theta``, on a copy of the policy in ``precision``."""
+    if precision != theta.dtype:
+        flat = FlatPolicy(copy.deepcopy(flat.module).to(precision), flat.loss_fn, flat.l2)
+        theta, s, a = theta.to(precision), s.to(precision), a.to(precision)
+    return Curvature(flat, theta, s, a, "hessian", batch_size=batch_size)
+
+
+def _lbfgs_in(
+    precision: torch.dtype,
+    objective: _Objective,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    max_iter: int,
+    grad_tol: float,
+    quiet: bool,
+) -> int:
+    """:func:`_lbfgs` with the policy, the data and the proximal anchor in ``precision``."""
+    if precision == s.dtype:
+        return _lbfgs(objective, s, a, max_iter, grad_tol, quiet)
+    flat = objective.flat
+    low = FlatPolicy(copy.deepcopy(flat.module).to(precision), flat.loss_fn, flat.l2)
+    low_objective = _Objective(low, objective.proximal)
+    low_objective.anchor = objective.anchor.to(precision)
+    iterations = _lbfgs(low_objective, s.to(precision), a.to(precision), max_iter, grad_tol, quiet)
+    flat.load(low.theta().to(s.dtype))
+    return iterations
 
 
 #: L-BFGS iterations per call of the optimiser, between updates of the progress bar.
