@@ -16,9 +16,15 @@ $(BIN)/python:
 # Elsewhere, `make test TORCH_INDEX=https://download.pytorch.org/whl/cpu` takes PyTorch's CPU wheel.
 TORCH_INDEX ?=
 TORCH_FROM := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX),)
+# The review's browser tests drive Debian's chromium (Playwright downloads no browser here);
+# without root and apt-get they skip and say why.
+CHROMIUM := command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get \
+	>/dev/null && apt-get update -q && apt-get install -y -q chromium; } || \
+	echo "chromium not installed: the browser tests of demoscrub review skip"
 $(STAMP): $(BIN)/python pyproject.toml
+	@$(CHROMIUM)
 	$(BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
-	$(BIN)/pip install --quiet -e '.[dev,nao,pose,mocap]'
+	$(BIN)/pip install --quiet -e '.[dev,nao,pose,mocap,review]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -43,12 +49,13 @@ MIN_STAMP := $(MIN_VENV)/.installed
 MIN_PYTEST_ARGS ?= -m "not slow"
 $(MIN_STAMP): pyproject.toml .ci/min_requirements.py
 	rm -rf $(MIN_VENV)
+	@$(CHROMIUM)
 	$(PYTHON) -m venv $(MIN_VENV)
 	$(MIN_BIN)/pip install --quiet --upgrade pip
 	$(MIN_BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
 	$(MIN_BIN)/python .ci/min_requirements.py --extra dev --extra nao --extra pose --extra mocap \
-		> $(MIN_VENV)/constraints.txt
-	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose,mocap]'
+		--extra review > $(MIN_VENV)/constraints.txt
+	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose,mocap,review]'
 	$(MIN_BIN)/pip check
 	touch $(MIN_STAMP)
 

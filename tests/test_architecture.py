@@ -24,7 +24,7 @@ LAYERS = {
     5: ("detectors",),
     6: ("pipeline",),
     7: ("experiments", "robot"),
-    8: ("report",),
+    8: ("report", "review"),
     9: ("cli",),
     10: ("__main__",),
 }

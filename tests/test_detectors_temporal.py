@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.temporal import TemporalOptions, lag_scores, temporal, threshold
+from demoscrub.detectors.temporal import (
+    MAX_SHIFT,
+    TemporalOptions,
+    lag_scores,
+    temporal,
+    threshold,
+)
 from demoscrub.errors import DemoscrubError
 
 
@@ -39,7 +45,7 @@ def test_a_still_pose_is_never_flagged_whatever_its_actions():
     predictions[:12] = predictions[0]
     actions[:12] = predictions[0] + np.random.default_rng(1).normal(0, 0.5, (12, 4))
     scores, _ = lag_scores(actions, predictions, episodes)
-    assert (scores[:12] == threshold(3)).all()
+    assert (scores[:12] == threshold(MAX_SHIFT)).all()
 
 
 def test_only_the_order_within_an_episode_matters():

@@ -98,6 +98,42 @@ def top_k(influence: np.ndarray, k: int) -> Handling:
     )
 
 
+def algorithm1_with_verdicts(
+    influence: np.ndarray, alpha: float, keep: np.ndarray, remove: np.ndarray
+) -> Handling:
+    """Algorithm 1 after a teacher's verdicts: the items in ``remove`` (a boolean mask) go first,
+    most negative first; those in ``keep`` are never removed; of the rest, the most negative
+    are removed until r of what remains falls to ``alpha``, or no unjudged negative is left
+    (kept negatives can hold r above alpha). ``r_before`` is r of the whole set."""
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must lie in [0, 1], got {alpha}")
+    influence = np.asarray(influence, dtype=np.float64)
+    keep, remove = np.asarray(keep, dtype=bool), np.asarray(remove, dtype=bool)
+    if (keep & remove).any():
+        raise ValueError("an item cannot be both kept and removed")
+    order = removal_order(influence)
+    taken = order[remove[order]]
+    taken = np.concatenate([taken, np.flatnonzero(remove & (influence >= 0))])
+    candidates = order[~keep[order] & ~remove[order]]
+    remaining = influence[~remove]
+    pos = remaining[remaining > 0].sum()
+    kept_neg = -influence[order[keep[order]]].sum()
+    # As in algorithm1: suffix sums from the mildest candidate up, plus the kept negatives.
+    magnitudes = -influence[candidates]
+    remaining_neg = kept_neg + np.concatenate([np.cumsum(magnitudes[::-1])[::-1], [0.0]])
+    denominator = remaining_neg + pos
+    r = np.divide(
+        remaining_neg, denominator, out=np.zeros_like(remaining_neg), where=denominator > 0
+    )
+    below = r <= alpha
+    count = int(np.argmax(below)) if below.any() else len(candidates)
+    removed = np.concatenate([taken, candidates[:count]]).astype(int)
+    return Handling(
+        removed, len(influence), negative_proportion(influence), float(r[count]), "algorithm1",
+        alpha,
+    )
+
+
 def handle(
     influence: np.ndarray, strategy: str = "algorithm1", alpha: float = 0.10, k: int | None = None
 ) -> Handling:

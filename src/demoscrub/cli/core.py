@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import fields
+from pathlib import Path
 
 import click
 import numpy as np
@@ -20,7 +21,19 @@ from demoscrub.influence import distributed
 from demoscrub.influence.curvature import CURVATURES
 from demoscrub.influence.scores import ALL_SOLVERS
 from demoscrub.metrics import DEFAULT_PCR_THRESHOLD, action_mse, euclidean_errors, pcr
-from demoscrub.policies.io import TrainedPolicy, load_policy, save_policy
+from demoscrub.policies.estimators import (
+    CLASS_PREFIX,
+    ESTIMATOR_POLICIES,
+    EstimatorReport,
+    is_estimator_policy,
+)
+from demoscrub.policies.io import (
+    ESTIMATOR_SUFFIX,
+    TORCH_SUFFIX,
+    TrainedPolicy,
+    load_policy,
+    save_policy,
+)
 from demoscrub.policies.limiting_filter import read_limiting_filter
 from demoscrub.serial import jsonable
 
@@ -40,6 +53,13 @@ def columns_options(f):
 
 
 def policy_options(f):
+    f = click.option(
+        "--policy-params",
+        metavar="JSON",
+        default=None,
+        help="Constructor parameters of an estimator policy as a JSON object, over its defaults, "
+        "e.g. '{\"n_neighbors\": 1, \"weights\": \"distance\"}' for knn (docs/policies.md).",
+    )(f)
     f = click.option(
         "--max-iter",
         default=1000,
@@ -65,8 +85,9 @@ def policy_options(f):
         type=Input(),
         default="mlp",
         show_default=True,
-        help="Policy to derive: linear, mlp, convnet (or a domain policy), or a saved "
-        "policy .pt file to use as theta_hat without retraining.",
+        help="Policy to derive: linear, mlp, convnet (or a domain policy); one without gradients: "
+        "knn, forest, gbr, gp or sklearn:package.module.Class (--policy-params); or a saved "
+        "policy (.pt, .joblib) to use as theta_hat without retraining.",
     )(f)
     return f
 
@@ -114,6 +135,13 @@ def influence_options(f):
         help="H of eq. 10: the exact Hessian or the Gauss-Newton matrix.",
     )(f)
     f = click.option(
+        "--refits",
+        type=click.IntRange(min=2),
+        default=None,
+        help="--detector loo: the most re-fits; exact effects when the episodes need no more "
+        "(default 200).",
+    )(f)
+    f = click.option(
         "--neighbours",
         type=click.IntRange(min=1),
         default=None,
@@ -131,6 +159,7 @@ DETECTOR_OPTIONS = {
     "batch_size": "batch_size",
     "device": "device",
     "neighbours": "k",
+    "refits": "refits",
 }
 
 
@@ -166,12 +195,53 @@ def _check_values(*sets: DemoSet) -> None:
             click.echo(f"demoscrub: warning: {warning}", err=True)
 
 
-def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
-    """A saved policy file, or a policy derived from ``train`` by name."""
-    from demoscrub.policies.fit import fit_policy
+def _policy_params(text: str | None) -> dict:
+    """``--policy-params``: a JSON object, refused in one line otherwise."""
+    if text is None:
+        return {}
+    try:
+        params = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DemoscrubError(f"--policy-params: not JSON ({exc})") from exc
+    if not isinstance(params, dict):
+        raise DemoscrubError(
+            f"--policy-params: expected a JSON object {{\"name\": value}}, got {text}"
+        )
+    return params
+
+
+def _given(name: str) -> bool:
+    ctx = click.get_current_context()
+    return ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE
+
+
+def _policy(
+    spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet, params=None,
+    detector: str | None = None,
+):
+    """A saved policy file, or a policy derived from ``train`` by name (an estimator policy
+    with ``--policy-params``), to its exact minimum unless ``detector`` needs none."""
+    from demoscrub.detectors import get_detector
+    from demoscrub.policies.fit import derivation_for, fit_policy
 
     limiting = read_limiting_filter(limits_path) if limits_path else None
-    if spec.endswith(".pt"):
+    estimator = is_estimator_policy(spec)
+    if params is not None and not estimator:
+        raise DemoscrubError(
+            f"--policy-params applies to the estimator policies ({', '.join(ESTIMATOR_POLICIES)}, "
+            f"{CLASS_PREFIX}package.module.Class), not to --policy {spec}"
+        )
+    if estimator:
+        for option in ("l2", "max_iter"):
+            if _given(option):
+                raise DemoscrubError(
+                    f"--{option.replace('_', '-')} does not apply to --policy {spec}: it has no "
+                    "parameters to derive"
+                )
+        return fit_policy(
+            train, spec, seed=seed, limiting_filter=limiting, **_policy_params(params)
+        )
+    if spec.endswith((TORCH_SUFFIX, ESTIMATOR_SUFFIX)):
         policy = load_policy(spec)
         if list(policy.state_names) != list(train.state_names) or list(
             policy.action_names
@@ -184,8 +254,10 @@ def _policy(spec: str, train: DemoSet, l2, seed, limits_path, max_iter, quiet):
         if limiting is not None:
             policy.limiting_filter = limiting.aligned(policy.action_names)
         return policy, None
+    exact = detector is None or get_detector(detector).needs_gradient
     return fit_policy(
-        train, spec, l2=l2, seed=seed, limiting_filter=limiting, max_iter=max_iter, quiet=quiet
+        train, spec, l2=l2, seed=seed, limiting_filter=limiting, max_iter=max_iter, quiet=quiet,
+        **derivation_for(exact),
     )
 
 
@@ -201,10 +273,19 @@ def _write_frame(frame: pd.DataFrame, path) -> None:
     frame.to_csv(path, index=False)
 
 
-def _derivation_line(report) -> str:
+def _derivation_line(report, detector: str | None = None) -> str:
+    from demoscrub.detectors import get_detector
+
     if report is None:
         return "policy: loaded (not retrained)"
-    state = "converged" if report.converged else "NOT converged (influence assumes a minimum)"
+    if isinstance(report, EstimatorReport):
+        return f"policy fitted: training loss {report.train_loss:.6g} in {report.seconds:.2f} s"
+    if report.converged:
+        state = "converged"
+    elif detector is None or get_detector(detector).needs_gradient:
+        state = "NOT converged (influence assumes a minimum)"
+    else:
+        state = f"a fit, not the exact minimum, which --detector {detector} does not need"
     return (
         f"policy derived: training loss {report.train_loss:.6g}, gradient norm "
         f"{report.grad_norm:.2e} after {report.iterations} iterations ({state})"
@@ -225,8 +306,8 @@ def selection_options(f):
 @click.option(
     "--out",
     required=True,
-    type=Output(suffixes=(".pt",)),
-    help="Where to save the policy (.pt).",
+    type=Output(suffixes=(TORCH_SUFFIX, ESTIMATOR_SUFFIX)),
+    help="Where to save the policy: .pt for a network, .joblib for an estimator policy.",
 )
 @columns_options
 @selection_options
@@ -245,6 +326,7 @@ def train(
     l2,
     limits_path,
     max_iter,
+    policy_params,
     seed,
     as_json,
     quiet,
@@ -253,12 +335,18 @@ def train(
 
     TRAIN is a CSV/Parquet/NPZ table, a robomimic HDF5 file, a LeRobot folder or a Minari data
     set."""
+    suffix = ESTIMATOR_SUFFIX if is_estimator_policy(policy_spec) else TORCH_SUFFIX
+    saved = policy_spec.endswith((TORCH_SUFFIX, ESTIMATOR_SUFFIX))
+    if not saved and Path(out).suffix.lower() != suffix:
+        raise DemoscrubError(f"--out {out}: a {policy_spec} policy is saved as a {suffix} file")
     data = load_set(
         train_path, state_cols=state_cols, action_cols=action_cols, obs_keys=obs_keys,
         action_key=action_key, mask=mask, episodes=episodes,
     )
     _check_values(data)
-    policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
+    policy, report = _policy(
+        policy_spec, data, l2, seed, limits_path, max_iter, quiet, policy_params
+    )
     with all_or_nothing() as staging:
         save_policy(policy, staging.file(out))
     summary = {"policy": out, "derivation": None if report is None else report.to_dict()}
@@ -327,11 +415,13 @@ def influence(
     l2,
     limits_path,
     max_iter,
+    policy_params,
     curvature,
     solver,
     damping,
     batch_size,
     neighbours,
+    refits,
     seed,
     as_json,
     quiet,
@@ -373,7 +463,10 @@ def influence(
         raise DemoscrubError(f"{data.source}: --episodes-csv needs an 'episode' column")
     if rank == 0:
         _check_values(data, reference)
-    policy, report = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
+    policy, report = _policy(
+        policy_spec, data, l2, seed, limits_path, max_iter, quiet,
+        policy_params, detector,
+    )
     result = detect(detector, policy, data, reference, seed=seed, quiet=quiet, **options)
     if rank != 0:
         return
@@ -396,7 +489,7 @@ def influence(
         summary,
         as_json,
         [
-            _derivation_line(report),
+            _derivation_line(report, detector),
             f"{detector} scores of {len(data)} demonstrations against {len(reference)} reference "
             f"demonstrations: {negative} negative",
             _diagnostics_line(result.diagnostics),
@@ -517,6 +610,13 @@ def score_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
     type=Output(folder=True),
     help="LeRobot: also write a new data set folder without the removed episodes.",
 )
+@click.option(
+    "--decisions",
+    "decisions_path",
+    type=Input(dir_okay=False, exists=True),
+    help="A teacher's verdicts from demoscrub review: kept ones are never removed, removed "
+    "ones always are, Algorithm 1 decides the rest.",
+)
 @detector_option
 @columns_options
 @dataset_options
@@ -538,6 +638,7 @@ def clean(
     mask_name,
     in_place,
     out_dataset,
+    decisions_path,
     detector,
     state_cols,
     action_cols,
@@ -551,19 +652,25 @@ def clean(
     l2,
     limits_path,
     max_iter,
+    policy_params,
     curvature,
     solver,
     damping,
     batch_size,
     neighbours,
+    refits,
     seed,
     as_json,
     quiet,
 ):
     """Remove the bad demonstrations of TRAIN, judged on the reference set REF; write the rest."""
+    from demoscrub.data.decisions import load as load_decisions
     from demoscrub.pipeline import clean as run_clean
 
     options = detector_options(detector)
+    if decisions_path and strategy != "algorithm1":
+        raise DemoscrubError(f"--decisions applies to --strategy algorithm1, not {strategy}")
+    decisions = load_decisions(decisions_path) if decisions_path else None
     if strategy == "top-k" and k is None:
         raise DemoscrubError("--strategy top-k needs --k")
     if out is None and not in_place and out_dataset is None:
@@ -599,7 +706,10 @@ def clean(
     if group_by == "episode" and data.episodes is None:
         raise DemoscrubError(f"{data.source}: --group-by episode needs an 'episode' column")
     _check_values(data, reference)
-    policy, _ = _policy(policy_spec, data, l2, seed, limits_path, max_iter, quiet)
+    policy, _ = _policy(
+        policy_spec, data, l2, seed, limits_path, max_iter, quiet,
+        policy_params, detector,
+    )
     outcome = run_clean(
         data,
         reference,
@@ -613,6 +723,7 @@ def clean(
         seed=seed,
         quiet=quiet,
         detector_options=options,
+        decisions=decisions,
     )
     from demoscrub.data.episodic import episode_table, plot_episode_influence, write_decision
 
@@ -652,15 +763,31 @@ def clean(
         "n_kept_rows": int(outcome.kept_rows.sum()),
         "diagnostics": outcome.scores.diagnostics,
     }
+    verdict_lines = []
+    if decisions is not None:
+        alone, verdicts = outcome.without_verdicts, decisions.verdicts()
+        summary["verdicts"] = {
+            "file": decisions_path,
+            "kept": sum(v == "keep" for v in verdicts.values()),
+            "removed": sum(v == "remove" for v in verdicts.values()),
+            "without_verdicts": {"r_after": alone.r_after, f"n_removed_{unit}": len(alone.removed)},
+        }
+        verdict_lines = [
+            f"teacher's verdicts ({decisions_path}): {summary['verdicts']['kept']} kept, "
+            f"{summary['verdicts']['removed']} removed; without them Algorithm 1 would remove "
+            f"{len(alone.removed)} {unit} (r after {alone.r_after:.4f})",
+        ]
     _emit(
         summary,
         as_json,
         [
             *_choice_lines(outcome.scores.diagnostics),
             f"{outcome.scores.diagnostics.get('chosen', detector)} scores: negative proportion "
-            f"r = {h.r_before:.4f} before, {h.r_after:.4f} after (alpha = {outcome.alpha:g})",
+            f"r = {h.r_before:.4f} before, {h.r_after:.4f} after (alpha = {outcome.alpha:g})"
+            + (" with the teacher's verdicts" if decisions is not None else ""),
             f"removed {len(h.removed)} of {h.n_total} {unit} ({n_removed_rows} rows); "
             f"kept {int(outcome.kept_rows.sum())}",
+            *verdict_lines,
             *(f"wrote {w}" for w in written),
         ],
     )

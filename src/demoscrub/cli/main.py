@@ -48,13 +48,14 @@ def cli() -> None:
 
 
 def _register() -> None:
-    from demoscrub.cli import core, experiments, record, robot
+    from demoscrub.cli import core, experiments, record, review, robot
 
     for command in (
         core.train,
         core.influence,
         core.clean,
         core.evaluate,
+        review.review,
         experiments.benchmark,
         record.record,
         robot.imitate_command,

@@ -46,12 +46,14 @@ class ScoreFunction(Protocol):
 
 @dataclass(frozen=True)
 class Detector:
-    """A detector by name: its score function and its options dataclass."""
+    """A detector by name: its score function and its options dataclass; ``needs_gradient`` when
+    it differentiates the policy (a policy without gradients is refused)."""
 
     name: str
     score: ScoreFunction
     options: type
     summary: str
+    needs_gradient: bool = False
 
     def make_options(self, given: dict[str, Any] | Any | None = None):
         """The options dataclass from keyword values; an option it does not have is refused."""

@@ -17,7 +17,7 @@ from demoscrub.influence.curvature import CURVATURES
 from demoscrub.influence.functional import FlatPolicy
 from demoscrub.influence.loss import LossFn, mse
 from demoscrub.influence.scores import ALL_SOLVERS, InfluenceResult, influence_scores
-from demoscrub.policies.io import TrainedPolicy
+from demoscrub.policies.io import TrainedPolicy, policy_name
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,11 @@ def compute_influence(
     reference = train.check_compatible(reference)
     trained = isinstance(policy, TrainedPolicy)
     module = policy.module if trained else policy
+    if not isinstance(module, nn.Module):
+        raise DemoscrubError(
+            f"influence functions need a differentiable policy; {policy_name(module)} has no "
+            "gradient"
+        )
     if l2 is None:
         l2 = policy.info.get("derivation", {}).get("l2", 0.0) if trained else 0.0
     if device is not None:

@@ -19,20 +19,18 @@ recorded the training set.
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-from torch import nn
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
 from demoscrub.detectors.residual import residual_scores
-from demoscrub.policies.derivation import DerivationReport, derive_policy
-from demoscrub.policies.fit import policy_l2
-from demoscrub.policies.io import TrainedPolicy
+from demoscrub.policies.derivation import DerivationReport
+from demoscrub.policies.fit import policy_l2, refit_model
+from demoscrub.policies.io import PolicyModel, TrainedPolicy
 
 #: A trimmed fit must keep a majority of the set: beyond half, the "outliers" could be the data
 #: (the 50 % breakdown point of least trimmed squares).
@@ -55,7 +53,7 @@ def trimmed_rows(scores: np.ndarray, max_share: float = MAX_TRIMMED_SHARE) -> np
 
 
 def trimmed_refit(
-    module: nn.Module,
+    module: PolicyModel,
     train: DemoSet,
     reference: DemoSet,
     kept: np.ndarray,
@@ -63,27 +61,24 @@ def trimmed_refit(
     l2: float,
     max_iter: int = REFIT_MAX_ITER,
     quiet: bool = True,
-) -> tuple[nn.Module, DerivationReport]:
-    """A copy of ``module`` re-derived, warm-started, on the ``kept`` training demonstrations and
-    the reference set (same ridge penalty, normalisation kept)."""
-    module = copy.deepcopy(module)
-    report = derive_policy(
+) -> tuple[PolicyModel, DerivationReport | None]:
+    """``module`` re-fitted on the ``kept`` training demonstrations and the reference set
+    (:func:`~demoscrub.policies.fit.refit_model`: a network warm-started with the same ridge
+    penalty, an estimator afresh; normalisation kept)."""
+    return refit_model(
         module,
         np.vstack([train.states[kept], reference.states]),
         np.vstack([train.actions[kept], reference.actions]),
         l2=l2,
         max_iter=max_iter,
-        fit_normalisation=False,
-        polish=False,
         quiet=quiet,
     )
-    return module, report
 
 
 class Refit(NamedTuple):
     """The last re-fitted module, its residual scores and tolerance, one record per round."""
 
-    module: nn.Module
+    module: PolicyModel
     scores: np.ndarray
     tolerance: float
     history: list[dict]
@@ -114,8 +109,9 @@ def refit_rounds(
         history.append({
             "n_trimmed": int((~kept).sum()),
             "tolerance": tolerance,
-            "refit_grad_norm": report.grad_norm,
-            "refit_iterations": report.iterations,
+            # An estimator's re-fit has no gradient and no iterations.
+            "refit_grad_norm": None if report is None else report.grad_norm,
+            "refit_iterations": None if report is None else report.iterations,
         })
     return Refit(module, scores, tolerance, history)
 

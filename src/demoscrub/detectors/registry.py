@@ -11,8 +11,12 @@ and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
 row's own (:mod:`demoscrub.detectors.pooled`).
 ``kinematic``: for the Nao imitation layout, how far the recorded angles' forward kinematics,
 seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
+``temporal``: operator lag, a frame's residual along the motion the policy predicts to another
+frame of its episode (:mod:`demoscrub.detectors.temporal`).
 ``knn-shapley``: each demonstration's exact Shapley value for a k-NN policy on the reference set,
 policy-free (:mod:`demoscrub.detectors.knn`).
+``loo``: each episode's leave-one-out effect on the reference loss by re-fits, exact or sampled,
+for any policy that can be re-fitted (:mod:`demoscrub.detectors.loo`).
 ``auto`` (the default): the candidate and the alpha whose removal gives the lowest loss on a
 held-out part of the reference set, removing as little as that evidence allows
 (:mod:`demoscrub.detectors.select`). docs/detectors.md compares them.
@@ -27,25 +31,32 @@ from demoscrub.detectors.base import Detector, Scores
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
 from demoscrub.detectors.kinematic import KinematicOptions, kinematic
 from demoscrub.detectors.knn import KnnShapleyOptions, knn_shapley
+from demoscrub.detectors.loo import LooOptions, loo
 from demoscrub.detectors.paper import PaperOptions, paper
 from demoscrub.detectors.pooled import cv_combined, cv_episode
 from demoscrub.detectors.refit import RefitOptions, refit_residual
 from demoscrub.detectors.residual import ResidualOptions, residual
 from demoscrub.detectors.select import AutoOptions, auto
-from demoscrub.errors import check_choice
-from demoscrub.policies.io import TrainedPolicy
+from demoscrub.detectors.temporal import TemporalOptions, temporal
+from demoscrub.errors import DemoscrubError, check_choice
+from demoscrub.policies.io import TrainedPolicy, policy_name
 
 DETECTORS: dict[str, Detector] = {
     d.name: d
     for d in (
-        Detector("paper", paper, PaperOptions, "the seed paper's influence I_n (eq. 11)"),
+        Detector(
+            "paper", paper, PaperOptions, "the seed paper's influence I_n (eq. 11)",
+            needs_gradient=True,
+        ),
         Detector("residual", residual, ResidualOptions, "in-sample loss against tau"),
         Detector("refit-residual", refit_residual, RefitOptions, "loss after a trimmed re-fit"),
         Detector("cv-residual", cv_residual, CrossvalOptions, "held-out loss by episode folds"),
         Detector("cv-episode", cv_episode, CrossvalOptions, "held-out loss pooled per episode"),
         Detector("cv-combined", cv_combined, CrossvalOptions, "row or episode beyond tolerance"),
         Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
+        Detector("temporal", temporal, TemporalOptions, "a frame recording another's action"),
         Detector("knn-shapley", knn_shapley, KnnShapleyOptions, "exact Shapley value, k-NN policy"),
+        Detector("loo", loo, LooOptions, "leave-one-episode-out effect on the reference loss"),
         Detector("auto", auto, AutoOptions, "chosen on a held-out part of the reference set"),
     )
 }
@@ -71,6 +82,12 @@ def detect(
     """Score every training demonstration with the named detector; ``options`` are the fields of
     its options dataclass (an unknown one is refused)."""
     detector = get_detector(name)
+    if detector.needs_gradient and not policy.differentiable:
+        usable = [d for d, known in DETECTORS.items() if not known.needs_gradient]
+        raise DemoscrubError(
+            f"--detector {name} needs a differentiable policy and {policy_name(policy.module)} "
+            f"has no gradient; use one of {', '.join(usable)}"
+        )
     scores = detector.score(
         policy, train, reference, detector.make_options(options), seed=seed, quiet=quiet
     )

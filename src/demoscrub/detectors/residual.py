@@ -28,12 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.stats import chi2
-from torch import nn
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
 from demoscrub.influence.loss import mse
-from demoscrub.policies.io import TrainedPolicy
+from demoscrub.policies.io import PolicyModel, TrainedPolicy, model_actions
 
 #: The quantile of the chi-square outlier rule (as in Rousseeuw and Van Driessen's reweighted
 #: minimum covariance determinant): 2.5 % of correct demonstrations are allowed to exceed it.
@@ -41,16 +40,15 @@ OUTLIER_QUANTILE = 0.975
 
 
 def demonstration_losses(
-    module: nn.Module, states: np.ndarray, actions: np.ndarray, batch_size: int = 8192
+    module: PolicyModel, states: np.ndarray, actions: np.ndarray, batch_size: int = 8192
 ) -> np.ndarray:
-    """L(z_n, theta), the mean squared action error of the module's own output (no limiting
-    filter, as in training), per row."""
+    """L(z_n, theta), the mean squared action error of the model's own output (no limiting
+    filter, as in training), per row; a network or an estimator."""
     out = np.empty(len(states))
-    with torch.no_grad():
-        for i in range(0, len(states), batch_size):
-            s = torch.as_tensor(states[i : i + batch_size], dtype=torch.float64)
-            a = torch.as_tensor(actions[i : i + batch_size], dtype=torch.float64)
-            out[i : i + len(s)] = mse(module(s), a).numpy()
+    for i in range(0, len(states), batch_size):
+        predicted = torch.as_tensor(model_actions(module, states[i : i + batch_size]))
+        a = torch.as_tensor(actions[i : i + batch_size], dtype=torch.float64)
+        out[i : i + len(a)] = mse(predicted, a).numpy()
     return out
 
 
@@ -64,7 +62,7 @@ def outlier_tolerance(
 
 
 def residual_scores(
-    module: nn.Module, train: DemoSet, kept: np.ndarray | None = None, batch_size: int = 8192
+    module: PolicyModel, train: DemoSet, kept: np.ndarray | None = None, batch_size: int = 8192
 ) -> tuple[np.ndarray, float]:
     """(tau - L(z_n) for every training demonstration, tau), tau from the losses of the ``kept``
     rows (all rows when None)."""

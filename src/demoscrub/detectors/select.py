@@ -10,7 +10,9 @@ nothing fitted to any benchmark:
    held-out ``cv-residual``, with episodes the pooled ``cv-episode`` and ``cv-combined``
    (:mod:`demoscrub.detectors.pooled`), and for the Nao imitation layout the policy-free
    ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
-   and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance.
+   and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance;
+   with episodes of several frames the lag detector ``temporal``
+   (:mod:`demoscrub.detectors.temporal`) and ``temporal+cv`` likewise.
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
@@ -26,7 +28,6 @@ nothing fitted to any benchmark:
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass
 
@@ -45,16 +46,17 @@ from demoscrub.detectors.crossval import (
 from demoscrub.detectors.kinematic import applies, kinematic_scores
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance, residual_scores
+from demoscrub.detectors.temporal import MAX_SHIFT, lag_scores, threshold
+from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.errors import DemoscrubError
 from demoscrub.handling import handle_groups
-from demoscrub.policies.derivation import derive_policy
-from demoscrub.policies.fit import policy_l2
+from demoscrub.policies.fit import policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
 CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv",
+    "kinematic+cv", "temporal", "temporal+cv",
 )
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
@@ -150,14 +152,18 @@ def candidate_scores(
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
+    if has_frames(train):
+        predictions = policy.predict(train.states, filtered=False)
+        lag, _ = lag_scores(train.actions, predictions, train.episodes)
+        scores["temporal"] = lag
+        scores["temporal+cv"] = np.minimum(lag / threshold(MAX_SHIFT), row / row_tolerance)
     return {name: scores[name] for name in options.candidates if name in scores}
 
 
 def _validation_losses(policy, train, keep, validation, options, l2) -> np.ndarray:
-    module = copy.deepcopy(policy.module)
-    derive_policy(
-        module, train.states[keep], train.actions[keep], l2=l2,
-        max_iter=options.refit_max_iter, fit_normalisation=False, polish=False,
+    module, _ = refit_model(
+        policy.module, train.states[keep], train.actions[keep], l2=l2,
+        max_iter=options.refit_max_iter,
     )
     return demonstration_losses(
         module, validation.states, validation.actions, options.batch_size

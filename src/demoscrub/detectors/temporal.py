@@ -37,13 +37,16 @@ from demoscrub.detectors.residual import OUTLIER_QUANTILE
 from demoscrub.errors import DemoscrubError
 from demoscrub.policies.io import TrainedPolicy
 
+#: Frames either way a lag is looked for by default.
+MAX_SHIFT = 3
+
 
 @dataclass(frozen=True)
 class TemporalOptions:
     """The shifts +-1..``max_shift`` frames tried, over a ``window`` (odd) of frames around each:
     1, the frame alone, assumes nothing about how long a lag lasts."""
 
-    max_shift: int = 3
+    max_shift: int = MAX_SHIFT
     window: int = 1
 
     def __post_init__(self) -> None:
@@ -81,7 +84,7 @@ def lag_scores(
     actions: np.ndarray,
     predictions: np.ndarray,
     episodes: np.ndarray,
-    max_shift: int = 3,
+    max_shift: int = MAX_SHIFT,
     window: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(score_t of every row (module docstring), the most likely shift d: the one of the largest
