@@ -10,7 +10,8 @@ demonstrations with their own glitches. The reference set is seed 0's (2,292). B
 as CSV, as a user would give them.
 
 1. Stages: the library path the command line takes (read both CSVs, check the values, derive the
-   ``nao-imitation`` policy with its defaults, ``pipeline.clean`` with the default detector
+   ``nao-imitation`` policy as the command does for the default detector (float32 L-BFGS, no
+   polish: ``fit.derivation_for``), ``pipeline.clean`` with the default detector
    ``auto``, write the improved CSV), each stage timed by wrapping the library function that does
    it for the time of the run (nothing in the library is changed). The detector's own stages are
    the cross-validation (the trimmed re-fit and the fold fits), the rest of the candidates'
@@ -25,6 +26,7 @@ as CSV, as a user would give them.
 4. The Newton polish alone, from one L-BFGS end point, with its Hessian products in float64 or
    float32, over batches of 8192 rows or one batch.
 5. L-BFGS alone at 1 and at 2 torch threads.
+6. One of ``auto``'s re-fits in float64 and in float32 (what the re-fits run in now).
 
 One machine's load changes during a run: the load average is printed beside every figure, and
 only ratios measured in one run mean anything.
@@ -59,7 +61,7 @@ from demoscrub.data.episodic import write_decision
 from demoscrub.data.io import write_demoset
 from demoscrub.detectors import crossval, select
 from demoscrub.detectors.paper import compute_influence
-from demoscrub.detectors.registry import detect
+from demoscrub.detectors.registry import detect, get_detector
 from demoscrub.experiments.generator import generate_benchmark
 from demoscrub.influence.functional import FlatPolicy
 from demoscrub.policies import derivation, fit
@@ -156,7 +158,9 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
         "derive/lbfgs": (derivation, "_lbfgs"),
         "derive/polish": (derivation, "_newton_polish"),
     }):
-        policy, report = fit.fit_policy(data, POLICY, seed=seed)
+        policy, report = fit.fit_policy(
+            data, POLICY, seed=seed, **fit.derivation_for(get_detector("auto").needs_gradient)
+        )
     with clock.stage("clean"), clock.wrapping({
         "detect": (pipeline, "detect"),
         "detect/cv": (select, "held_out_losses"),
@@ -184,7 +188,9 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
          f"{'converged' if report.converged else 'NOT converged'} (<= "
          f"{derivation.CONVERGED_GRAD_NORM:g}), training loss {report.train_loss:.6g}"),
         ("  L-BFGS", s["derive/lbfgs"], f"{clock.results['derive/lbfgs'][0]} iterations"),
-        ("  Newton polish", s["derive/polish"], f"{clock.results['derive/polish'][0]} steps"),
+        ("  Newton polish", s["derive/polish"],
+         f"{clock.results['derive/polish'][0]} steps" if clock.results["derive/polish"]
+         else "not run: auto needs no exact minimum"),
         ("  normalisation, final gradient", s["derive"] - s["derive/lbfgs"] - s["derive/polish"],
          ""),
         ("auto detector (detect)", s["detect"],
@@ -498,6 +504,36 @@ def run_threads(train: DemoSet, repeat: int, iterations: int, seed: int) -> None
           f"{np.median(times[2]):.1f} s, {np.median(times[1]):.1f} s)", flush=True)
 
 
+def run_refits(train: DemoSet, repeat: int, seed: int) -> None:
+    """Part 6: one of auto's re-fits (refit_max_iter L-BFGS iterations, warm-started, without a
+    random 5 % of the rows) in float64 and in float32, interleaved."""
+    policy, _ = fit.fit_policy(train, POLICY, seed=seed, **fit.derivation_for(False))
+    keep = np.random.default_rng(seed).random(len(train)) > 0.05
+    l2 = fit.policy_l2(policy)
+    times: dict[str, list[float]] = defaultdict(list)
+    losses = {}
+    print(f"\none re-fit of {crossval.FOLD_MAX_ITER} L-BFGS iterations on {int(keep.sum()):,} "
+          f"rows, float64 and float32, {repeat} interleaved round(s):", flush=True)
+    for _ in range(repeat):
+        for precision in (torch.float64, torch.float32):
+            module = copy.deepcopy(policy.module)
+            before = load()
+            start = time.perf_counter()
+            report = derive_policy(
+                module, train.states[keep], train.actions[keep], l2=l2,
+                max_iter=crossval.FOLD_MAX_ITER, fit_normalisation=False, polish=False,
+                precision=precision,
+            )
+            times[str(precision)].append(time.perf_counter() - start)
+            losses[str(precision)] = report.train_loss
+            print(f"  {precision}: {times[str(precision)][-1]:.2f} s, training loss "
+                  f"{report.train_loss:.6g}, load {before}", flush=True)
+    f64, f32 = (np.median(times[str(p)]) for p in (torch.float64, torch.float32))
+    print(f"float32 takes {f32 / f64:.2f}x the time of float64 (medians {f32:.2f} s, "
+          f"{f64:.2f} s); training loss {losses[str(torch.float32)]:.6g} against "
+          f"{losses[str(torch.float64)]:.6g}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
@@ -508,8 +544,8 @@ def main() -> None:
     parser.add_argument("--recipes", default=",".join(RECIPES),
                         help="comma-separated, the first the others are compared with; of "
                         f"{', '.join(RECIPES)}")
-    parser.add_argument("--parts", default="stages,command,recipes,polish,threads",
-                        help="which of stages, command, recipes, polish, threads to run")
+    parser.add_argument("--parts", default="stages,command,recipes,polish,threads,refits",
+                        help="which of stages, command, recipes, polish, threads, refits to run")
     parser.add_argument("--thread-iterations", type=int, default=200,
                         help="threads: L-BFGS iterations of each timing")
     parser.add_argument("--scores", default="cv-residual",
@@ -548,6 +584,8 @@ def main() -> None:
         if "threads" in parts:
             run_threads(load_sets(train_csv, ref_csv).train, args.repeat + 1,
                         args.thread_iterations, args.seed)
+        if "refits" in parts:
+            run_refits(load_sets(train_csv, ref_csv).train, args.repeat, args.seed)
 
 
 if __name__ == "__main__":

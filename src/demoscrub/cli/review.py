@@ -10,6 +10,7 @@ import pandas as pd
 
 from demoscrub.cli.core import (
     _check_values,
+    _emit,
     _policy,
     columns_options,
     common_options,
@@ -73,6 +74,15 @@ def _bind(host: str, port: int) -> socket.socket:
     help="The teacher's verdicts (JSON or CSV), saved after every one; an existing file is "
     "continued. clean --decisions honours them.",
 )
+@click.option(
+    "--rerun",
+    "rerun_path",
+    type=Output(suffixes=(".rrd",)),
+    default=None,
+    help="Write each episode's key joints, recorded and predicted angles (or states and "
+    "actions) and per-frame scores, flagged frames marked, to this Rerun file and exit "
+    "without serving the page (extra demoscrub[rerun]).",
+)
 @click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True,
               help="Port to serve on (0: any free one).")
 @click.option(
@@ -108,6 +118,7 @@ def review(
     ref_path,
     scores_path,
     decisions_path,
+    rerun_path,
     port,
     host,
     alpha,
@@ -141,11 +152,16 @@ def review(
 
     The demonstrations (or episodes) are listed most negative first, each with a picture of what
     was recorded, and Algorithm 1's proposal marked; the keys j/k move, x removes, a keeps,
-    u undoes. Scores come from scoring TRAIN against REF (as clean does) or from --scores."""
-    _require_extra()
+    u undoes. Scores come from scoring TRAIN against REF (as clean does) or from --scores.
+    With --rerun the review is written to a Rerun file instead of served."""
+    if rerun_path is None:
+        _require_extra()
+    else:
+        from demoscrub.review.rerun import require_rerun
+
+        require_rerun()
     from demoscrub.pipeline import PAPER_ALPHA, default_grouping
     from demoscrub.pipeline import clean as run_clean
-    from demoscrub.review.app import create_app, is_loopback
     from demoscrub.review.items import rank_items, scores_from_table
     from demoscrub.review.pictures import Pictures
     from demoscrub.review.session import DecisionStore, ReviewSession
@@ -196,6 +212,22 @@ def review(
     ranked = rank_items(data, scores, alpha=alpha, group_by=grouping, aggregate=aggregate,
                         detector=scored_by)
     predicted = None if policy is None else policy.predict(data.states)
+    if rerun_path is not None:
+        from demoscrub.review.rerun import export
+
+        series = export(data, ranked, predicted, rerun_path)
+        flagged = int(ranked.flagged_rows.sum())
+        _emit(
+            {"rerun": str(rerun_path), "episodes": len(series.episodes), "frames": len(data),
+             "flagged_frames": flagged, "detector": scored_by, "alpha": alpha},
+            as_json,
+            [f"{len(ranked.items)} {ranked.unit}s ranked by {scored_by}; wrote "
+             f"{len(series.episodes)} episodes, {flagged} frames flagged, to {rerun_path} "
+             f"(open it with: rerun {rerun_path})"],
+        )
+        return
+    from demoscrub.review.app import create_app, is_loopback
+
     store = DecisionStore(decisions_path, ranked)
     session = ReviewSession(
         ranked, data, store, Pictures(ranked, data, predicted),
