@@ -16,6 +16,7 @@ from sklearn.neighbors import KNeighborsRegressor
 from demoscrub.cli.experiments import benchmark
 from demoscrub.data.io import read_demoset
 from demoscrub.errors import DemoscrubError
+from demoscrub.experiments import generator
 from demoscrub.experiments.behaviours import (
     BEHAVIOURS,
     behaviour_frequencies,
@@ -689,6 +690,28 @@ def test_command_writes_one_folder_per_regime(tmp_path):
     for regime in ("iid", "sessions"):
         assert (tmp_path / regime / "train_clean.csv").exists()
         assert json.loads((tmp_path / regime / "benchmark.json").read_text())["seed"] == 3
+
+
+def test_a_failure_in_the_second_regime_leaves_no_file_of_the_first(tmp_path, monkeypatch):
+    # Every regime's folder lands or none does; a rerun's older files are kept as they were.
+    (tmp_path / "iid").mkdir()
+    (tmp_path / "iid" / "train_clean.csv").write_text("older\n")
+    original, calls = generator.write_demoset, []
+
+    def failing(demos, path):
+        calls.append(path)
+        if len(calls) > len(generator.MISLEADING_SHARES) + 3:  # into the second regime
+            raise OSError(28, "No space left on device")
+        original(demos, path)
+
+    monkeypatch.setattr(generator, "write_demoset", failing)
+    result = CliRunner().invoke(benchmark, ["nao-imitation", "--out", str(tmp_path), "--small",
+                                            "-q"])
+    assert isinstance(result.exception, OSError)
+    assert len(calls) == len(generator.MISLEADING_SHARES) + 4
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
+        "iid", "iid/train_clean.csv"]
+    assert (tmp_path / "iid" / "train_clean.csv").read_text() == "older\n"
 
 
 def test_command_rejects_a_file_as_output_folder(tmp_path):

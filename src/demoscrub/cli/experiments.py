@@ -9,6 +9,7 @@ from pathlib import Path
 
 import click
 
+from demoscrub.atomic import all_or_nothing
 from demoscrub.detectors.registry import DEFAULT_DETECTOR
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.generator import (
@@ -57,14 +58,19 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
             check_errors(kinds, name)
     except DemoscrubError as exc:
         raise DemoscrubError(f"--errors: {exc}") from None
+    benches = {}
     with progress_bar("nao-imitation", total=len(regimes), quiet=quiet) as bar:
         for name in regimes:
             bar.update(info=name)
-            bench = generate_benchmark(name, small=small, seed=seed, errors=kinds)
-            paths = write_benchmark(bench, out_dir / name)
+            benches[name] = generate_benchmark(name, small=small, seed=seed, errors=kinds)
             bar.advance()
-            click.echo(f"{out_dir / name}: {len(paths)} files (train {len(bench.clean)}, "
-                       f"reference {len(bench.reference)}, test {len(bench.test)})")
+    # Every regime's folder or none: a failure in the second leaves no half of the first.
+    with all_or_nothing() as staging:
+        paths = {name: write_benchmark(bench, out_dir / name, staging)
+                 for name, bench in benches.items()}
+    for name, bench in benches.items():
+        click.echo(f"{out_dir / name}: {len(paths[name])} files (train {len(bench.clean)}, "
+                   f"reference {len(bench.reference)}, test {len(bench.test)})")
 
 
 @click.command("reproduce")

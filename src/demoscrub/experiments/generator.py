@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from demoscrub.atomic import atomic_path, write_text
+from demoscrub.atomic import Staging, all_or_nothing
 from demoscrub.data.demoset import DemoSet
 from demoscrub.data.io import write_demoset
 from demoscrub.errors import DemoscrubError
@@ -863,34 +863,37 @@ ERROR_DESCRIPTIONS = {
 }
 
 
-def write_benchmark(bench: NaoBenchmark, out_dir: str | Path) -> list[Path]:
-    """Write the benchmark's CSV files, ``benchmark.json`` and ``README.md`` into ``out_dir``
-    (each file atomically) and return their paths."""
+def write_benchmark(
+    bench: NaoBenchmark, out_dir: str | Path, staging: Staging | None = None
+) -> list[Path]:
+    """Write the benchmark's CSV files, ``benchmark.json`` and ``README.md`` into ``out_dir``,
+    all of them or none, and return their paths; through ``staging`` when given, so that they
+    land together with the caller's other outputs."""
+    if staging is None:
+        with all_or_nothing() as own:
+            return write_benchmark(bench, out_dir, own)
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise DemoscrubError(f"{out_dir}: exists and is not a folder")
     written = []
 
-    def demoset(name: str, demos: DemoSet) -> None:
-        write_demoset(demos, out_dir / name)
+    def target(name: str) -> Path:
         written.append(out_dir / name)
+        return staging.file(out_dir / name)
 
-    demoset("train_clean.csv", bench.clean)
+    write_demoset(bench.clean, target("train_clean.csv"))
     for share, demos in bench.corrupted.items():
-        demoset(f"train_{share_tag(share)}.csv", demos)
-        path = out_dir / f"labels_{share_tag(share)}.csv"
-        with atomic_path(path) as tmp:
-            bench.labels[share].to_csv(tmp, index=False)
-        written.append(path)
-    demoset("reference.csv", bench.reference)
-    demoset("test.csv", bench.test)
-    write_text(out_dir / "benchmark.json", json.dumps(benchmark_metadata(bench), indent=2) + "\n")
+        write_demoset(demos, target(f"train_{share_tag(share)}.csv"))
+        bench.labels[share].to_csv(target(f"labels_{share_tag(share)}.csv"), index=False)
+    write_demoset(bench.reference, target("reference.csv"))
+    write_demoset(bench.test, target("test.csv"))
+    target("benchmark.json").write_text(json.dumps(benchmark_metadata(bench), indent=2) + "\n")
     settings = {"min_distance": MIN_MISLEADING_DISTANCE, "lag": "{}-{}".format(*LAG_FRAMES),
                 "careless": CARELESS_ERROR_STD, "offset": OFFSET_RAD,
                 "joints": "{}-{}".format(*OFFSET_JOINTS)}
     errors = "\n".join(f"- `{kind}`: {ERROR_DESCRIPTIONS[kind].format(**settings)}."
                        for kind in bench.errors)
-    write_text(out_dir / "README.md", README.format(
+    target("README.md").write_text(README.format(
         regime=bench.regime, seed=bench.seed, train=len(bench.clean),
         reference=len(bench.reference), test=len(bench.test), errors=errors,
         performer="" if bench.regime == "iid" else ", `performer`" + (

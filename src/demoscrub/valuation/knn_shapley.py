@@ -28,16 +28,35 @@ only (:func:`_coefficients`), so every difference costs O(d) after prefix and su
 farthest demonstration is in the top set only of coalitions smaller than K, whose expected squared
 sums follow from the first two moments of sampling without replacement (:func:`_farthest`).
 Cost per reference demonstration: O(N log N) for the sort, O(N d) for the values.
+
+Computation (:func:`knn_shapley_values`), streamed over the reference demonstrations so that
+memory is O(N + M), never N x M. Squared distances come from one matrix product per batch of
+references, ||t||^2 - 2 t . x + ||x||^2 (clipped at 0; identical training states share one
+distance, so exact copies tie). Each row is ordered by a single sort of 64-bit keys that hold the
+distance's leading bits and the row index in the trailing ones: equal keys cannot occur, the index
+breaks exact ties, and the rare neighbours whose distances differ only in the dropped bits are
+re-sorted by their full distance. The sums over coalitions telescope
+(:func:`_sorted_values`): sum_{q >= p} F_q . (e_q - e_{q+1}) = e_p . F_p - sum_{q > p} w_q e_q .
+e_{q+1} for the weighted farther sums F, and E_q . (e_q - e_{q+1}) = g_q - g_{q+1} + e_q . e_{q+1}
+with g_q = E_q . e_q, so one prefix sum of the sorted actions and one of the weighted actions,
+four dot products along the order and one scalar suffix sum give every value, with y entering
+only through scalars. :func:`shapley_of_sorted` is the recursion term by term, for checking.
 """
 
 from __future__ import annotations
 
 import operator
+import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-#: Reference demonstrations scored at once: memory is a few arrays of that many x N x d floats.
-REFERENCE_BATCH = 32
+#: Reference demonstrations whose distances are computed and sorted at once: memory is a few
+#: arrays of that many x N floats (the values are then computed one reference at a time).
+REFERENCE_BATCH = 16
+#: Threads by default: the batches share nothing but the inputs and numpy releases the GIL.
+MAX_WORKERS = 4
 
 
 def state_scale(train_states: np.ndarray) -> np.ndarray:
@@ -46,12 +65,59 @@ def state_scale(train_states: np.ndarray) -> np.ndarray:
     return np.where(spread, train_states.std(axis=0), 1.0)
 
 
+class _Distances:
+    """Squared Euclidean distances from points to fixed training states, one matrix product per
+    batch; identical training states are computed once, so their distances are equal bit for
+    bit whatever the product's rounding."""
+
+    def __init__(self, train: np.ndarray):
+        unique, inverse = np.unique(train, axis=0, return_inverse=True)
+        copies = len(unique) < len(train)
+        self.inverse = inverse.ravel() if copies else None
+        self.train = np.ascontiguousarray(unique if copies else train)
+        self.norms = np.einsum("nc,nc->n", self.train, self.train)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        squared = points @ self.train.T
+        squared *= -2.0
+        squared += self.norms
+        squared += np.einsum("mc,mc->m", points, points)[:, None]
+        np.maximum(squared, 0.0, out=squared)
+        return squared if self.inverse is None else squared[:, self.inverse]
+
+
+def _order(squared: np.ndarray) -> np.ndarray:
+    """[M, N] rows of each distance row (non-negative; values over 1e300 are capped in place),
+    nearest first, ties by row.
+
+    One sort of packed keys: the distance's bits with the trailing ``bits`` replaced by the row
+    (a uint64 order, read as positive finite float64 after moving every exponent up by one so
+    that none is subnormal). Keys never tie; rows whose distances differ only in the dropped
+    bits come out by row and are re-sorted by full distance."""
+    m, n = squared.shape
+    bits = max(1, (n - 1).bit_length())
+    low = np.uint64((1 << bits) - 1)
+    keys = np.minimum(squared, 1e300, out=squared).view(np.uint64) & ~low
+    keys |= np.arange(n, dtype=np.uint64)
+    keys += np.uint64(1 << 52)
+    keys = np.sort(keys.view(np.float64), axis=1).view(np.uint64)
+    same = ((keys[:, 1:] ^ keys[:, :-1]) >> np.uint64(bits)) == 0
+    order = (keys & low).astype(np.intp)
+    for row, at in zip(*np.nonzero(same), strict=True):
+        start, stop = at, at + 2
+        while start > 0 and same[row, start - 1]:
+            start -= 1
+        while stop < n and same[row, stop - 1]:
+            stop += 1
+        rows = np.sort(order[row, start:stop])  # the run, by row; then stably by distance
+        order[row, start:stop] = rows[np.argsort(squared[row, rows], kind="stable")]
+    return order
+
+
 def neighbour_order(points: np.ndarray, train: np.ndarray) -> np.ndarray:
-    """[M, N] training rows by distance to each point, nearest first, ties by row (stable)."""
-    squared = np.zeros((len(points), len(train)))
-    for column in range(train.shape[1]):
-        squared += (points[:, column, None] - train[None, :, column]) ** 2
-    return np.argsort(squared, axis=1, kind="stable")
+    """[M, N] training rows by distance to each point, nearest first, ties by row."""
+    points, train = np.asarray(points, np.float64), np.asarray(train, np.float64)
+    return _order(_Distances(train)(points))
 
 
 def _coefficients(n_train: int, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -77,18 +143,24 @@ def _coefficients(n_train: int, k: int) -> tuple[np.ndarray, np.ndarray]:
     return swap, member
 
 
-def _farthest(residuals: np.ndarray, squares: np.ndarray, k: int, empty: np.ndarray) -> np.ndarray:
-    """[M] value of the farthest training demonstration: it joins the top set of a coalition
-    only when fewer than K others came first."""
-    n_train, d = residuals.shape[1:]
-    last, last_square = residuals[:, -1], squares[:, -1]
+def _farthest(
+    sums: np.ndarray,
+    sum_squares: float,
+    last: np.ndarray,
+    last_square: float,
+    n_train: int,
+    k: int,
+    empty: float,
+) -> float:
+    """Value of the farthest training demonstration: it joins the top set of a coalition only
+    when fewer than K others came first. ``sums`` and ``sum_squares``: of e and ||e||^2 over the
+    others; ``last``: its own e."""
+    d = len(last)
     total = -last_square / d - empty
     others = n_train - 1
     if others:
-        sums = residuals[:, :-1].sum(axis=1)
-        sum_squares = squares[:, :-1].sum(axis=1)
-        cross = np.einsum("md,md->m", sums, sums) - sum_squares
-        toward = np.einsum("md,md->m", sums, last)
+        cross = sums @ sums - sum_squares
+        toward = sums @ last
         for size in range(1, min(k - 1, others) + 1):
             pairs = size * (size - 1) / (others * (others - 1)) if others > 1 else 0.0
             square = size / others * sum_squares + pairs * cross  # E || sum of e over S ||^2
@@ -97,13 +169,98 @@ def _farthest(residuals: np.ndarray, squares: np.ndarray, k: int, empty: np.ndar
     return total / n_train
 
 
+class _Weights:
+    """The data-free arrays of the recursion for N training demonstrations and K, once."""
+
+    def __init__(self, n_train: int, k: int):
+        self.k = k
+        self.swap, self.member = _coefficients(n_train, k)
+        # weight[l] = member[l - 1], the weight of e_l in the farther sums; weight[0] unused.
+        self.weight = np.concatenate([[0.0], self.member])
+        self.twice_member = 2 * self.member
+        # farther[p] = sum_{l >= p+2} weight_l, p = 0..N-2.
+        self.farther = np.append(np.cumsum(self.weight[::-1])[::-1][2:], 0.0)[: n_train - 1]
+        self.ranks = np.arange(1, n_train + 1, dtype=np.float64)
+
+
+def _sorted_values(
+    actions: np.ndarray,
+    squares: np.ndarray,
+    along: np.ndarray,
+    y: np.ndarray,
+    w: _Weights,
+    empty: float,
+    work: np.ndarray,
+) -> np.ndarray:
+    """[N] values, nearest first, for one reference demonstration (module docstring).
+
+    ``actions`` [d, N]: the training actions in that order; ``squares`` [N]: their squared
+    norms; ``along`` [N]: their dot products with the reference action ``y`` [d]; ``work``
+    [d, N] complex: scratch. With e = a - y, the terms in y are scalars, and those in ||y||^2
+    cancel: the weights of the recursion sum to zero against it."""
+    d, n = actions.shape
+    yy = y @ y
+    s = squares - 2 * along + yy  # ||e||^2
+    # One complex prefix sum: real P_q = sum_{l <= q} a_l, imaginary Q_q = sum weight_l a_l.
+    work.real = actions
+    np.multiply(actions, w.weight, out=work.imag)
+    np.cumsum(work, axis=1, out=work)
+    pref, weighted = work.real, work.imag
+    along_sums = np.cumsum(along)  # y . P_q
+    others_sum = pref[:, -1] - actions[:, -1] - (n - 1) * y  # sum of e but the farthest's
+    value_last = _farthest(others_sum, s[:-1].sum(), actions[:, -1] - y, s[-1], n, w.k, empty)
+    values = np.empty(n)
+    values[-1] = value_last
+    if n == 1:
+        return values
+    # g_q = E_q . e_q (E_q: the sum of e over the nearer ones) but for its ||y||^2 term.
+    g = np.einsum("dn,dn->n", pref, actions)
+    g -= along_sums
+    g -= (w.ranks - 2) * along
+    g -= squares
+    # The recursion's differences, summed from the far end.
+    steps = squares[:-1] - squares[1:]
+    steps -= 2 * (along[:-1] - along[1:])
+    steps *= w.swap
+    steps += w.twice_member * (g[:-1] - g[1:])
+    suffix = np.cumsum(steps[::-1])[::-1]
+    # 2 m_p e_p . e_{p+1} and 2 e_p . F_p, F_p = sum_{l >= p+2} weight_l e_l, but for ||y||^2.
+    near = actions[:, :-1]
+    direct = np.einsum("dn,dn->n", near, actions[:, 1:])
+    direct -= along[:-1]
+    direct -= along[1:]
+    direct *= w.twice_member
+    weighted_along = np.cumsum(w.weight * along)
+    far = np.einsum("d,dn->n", weighted[:, -1], near)  # not BLAS: a matrix-vector call costs more
+    far -= np.einsum("dn,dn->n", near, weighted[:, 1:])
+    far -= w.farther * along[:-1]
+    far -= weighted_along[-1]
+    far += weighted_along[1:]
+    direct += 2 * far
+    suffix += direct
+    suffix *= -1 / d
+    values[:-1] = suffix
+    values[:-1] += value_last
+    return values
+
+
 def shapley_of_sorted(residuals: np.ndarray, k: int, empty: np.ndarray) -> np.ndarray:
     """[M, N] exact Shapley values for residuals e = action - y [M, N, d], each row of M sorted
-    nearest first, and U(empty) [M]; in the same sorted order."""
+    nearest first, and U(empty) [M]; in the same sorted order. The recursion term by term, with
+    [M, N, d] arrays: the check on :func:`knn_shapley_values`, not its path."""
     m, n_train, d = residuals.shape
     squares = np.einsum("mnd,mnd->mn", residuals, residuals)
     values = np.empty((m, n_train))
-    values[:, -1] = _farthest(residuals, squares, k, empty)
+    for row in range(m):
+        values[row, -1] = _farthest(
+            residuals[row, :-1].sum(axis=0),
+            squares[row, :-1].sum(),
+            residuals[row, -1],
+            squares[row, -1],
+            n_train,
+            k,
+            empty[row],
+        )
     if n_train == 1:
         return values
     swap, member = _coefficients(n_train, k)
@@ -129,17 +286,25 @@ def knn_shapley_values(
     *,
     k: int,
     batch_size: int = REFERENCE_BATCH,
+    workers: int | None = None,
 ) -> np.ndarray:
     """[N] each training demonstration's exact Shapley value for the K-NN policy, averaged over
-    the reference demonstrations (module docstring); positive helpful, negative harmful."""
+    the reference demonstrations (module docstring); positive helpful, negative harmful.
+
+    Batches of ``batch_size`` reference demonstrations run on ``workers`` threads (default: the
+    CPU count, at most :data:`MAX_WORKERS`); their sums are added in batch order, so the result
+    does not depend on ``workers``. Memory O((N + M) + workers x batch_size x N), never N x M."""
     arrays = [
         np.asarray(a, dtype=np.float64)
         for a in (train_states, train_actions, reference_states, reference_actions)
     ]
     train_states, train_actions, reference_states, reference_actions = arrays
     k = operator.index(k)
-    if k < 1 or batch_size < 1:
-        raise ValueError(f"k and batch_size must be positive, got {k} and {batch_size}")
+    workers = min(os.cpu_count() or 1, MAX_WORKERS) if workers is None else workers
+    if k < 1 or batch_size < 1 or workers < 1:
+        raise ValueError(
+            f"k, batch_size and workers must be positive, got {k}, {batch_size} and {workers}"
+        )
     if not (
         all(a.ndim == 2 for a in arrays)
         and len(train_states) == len(train_actions) > 0
@@ -153,13 +318,44 @@ def knn_shapley_values(
         )
     n_train, n_reference = len(train_states), len(reference_states)
     scale = state_scale(train_states)
-    train_z, reference_z = train_states / scale, reference_states / scale
+    distances = _Distances(train_states / scale)
+    reference_z = reference_states / scale
+    # Actions about the training mean: U(empty) is then -||y||^2 / d, and the sums stay small.
     constant = train_actions.mean(axis=0)
+    actions = np.ascontiguousarray((train_actions - constant).T)  # [d, N]
+    targets = reference_actions - constant
+    squares = np.einsum("dn,dn->n", actions, actions)
+    weights = _Weights(n_train, k)
+
+    def batch(start: int) -> np.ndarray:
+        """The sum of the values over one batch of reference demonstrations, by training row."""
+        y_batch = targets[start : start + batch_size]
+        order = _order(distances(reference_z[start : start + batch_size]))
+        along_batch = y_batch @ actions  # [B, N] a . y, by training row
+        sorted_actions = np.empty_like(actions)
+        work = np.empty(actions.shape, dtype=np.complex128)
+        total = np.zeros(n_train)
+        for y, rows, along in zip(y_batch, order, along_batch, strict=True):
+            for column, out in zip(actions, sorted_actions, strict=True):
+                np.take(column, rows, out=out)
+            values = _sorted_values(
+                sorted_actions, squares[rows], along[rows], y, weights, -(y @ y) / len(y), work
+            )
+            total[rows] += values
+        return total
+
+    starts = range(0, n_reference, batch_size)
     total = np.zeros(n_train)
-    for start in range(0, n_reference, batch_size):
-        y = reference_actions[start : start + batch_size]
-        order = neighbour_order(reference_z[start : start + batch_size], train_z)
-        empty = -((constant - y) ** 2).mean(axis=1)
-        values = shapley_of_sorted(train_actions[order] - y[:, None, :], k, empty)
-        total += np.bincount(order.ravel(), weights=values.ravel(), minlength=n_train)
+    if workers == 1 or len(starts) == 1:
+        for start in starts:
+            total += batch(start)
+        return total / n_reference
+    with ThreadPoolExecutor(workers) as pool:
+        pending: deque = deque()
+        for start in starts:
+            pending.append(pool.submit(batch, start))
+            if len(pending) > workers:
+                total += pending.popleft().result()
+        while pending:
+            total += pending.popleft().result()
     return total / n_reference
