@@ -250,6 +250,16 @@ def test_removal_file_is_a_lerobot_edit_dataset_config(tmp_path):
     assert not (tmp_path / "bad.json").exists()
 
 
+def test_nothing_to_delete_still_replaces_an_older_removal_file(tmp_path):
+    # An older run's list must not survive to be run by mistake.
+    root = write_v30(tmp_path / "pusht")
+    out = tmp_path / "removal.json"
+    write_lerobot_removal(root, [3, 1], out, repo_id="me/pusht")
+    assert write_lerobot_removal(root, [], out, repo_id="me/pusht") is None
+    assert json.loads(out.read_text())["operation"] == {
+        "type": "delete_episodes", "episode_indices": []}
+
+
 @pytest.mark.parametrize("version", WRITERS)
 def test_folder_without_episodes_reads_back_reindexed(tmp_path, version):
     root = WRITERS[version](tmp_path / "ds")

@@ -221,13 +221,12 @@ def write_decision(
         target = path if in_place else out
         written.append(f"{target} (filter key mask/{mask_name}: {len(kept)} demos)")
     elif fmt == "lerobot":
-        if out and not removed:
-            written.append(f"nothing to {out}: no episode to delete")
-        elif out:
+        if out:
             command = lerobot.write_lerobot_removal(
                 path, [int(e) for e in removed], staging.file(out)
             )
-            written.append(f"{out} (episodes to delete; run: {command})")
+            written.append(f"{out} (episodes to delete; run: {command})" if command else
+                           f"{out} (no episode to delete: nothing to run)")
         if out_dataset:
             lerobot.write_lerobot_without(
                 path, [int(e) for e in removed], staging.folder(out_dataset)

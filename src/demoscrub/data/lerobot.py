@@ -406,7 +406,7 @@ def write_lerobot_removal(
     out: str | os.PathLike,
     *,
     repo_id: str | None = None,
-) -> str:
+) -> str | None:
     """Write the episodes to delete as a ``lerobot-edit-dataset`` config file (JSON).
 
     The file is an ``EditDatasetConfig`` (``repo_id``, ``root``, ``new_repo_id``, ``operation``
@@ -414,15 +414,17 @@ def write_lerobot_removal(
     ``lerobot-edit-dataset --config_path=<out>``. ``new_repo_id`` is set so that LeRobot writes a
     new data set instead of moving the original aside.
 
+    With no episode to delete the file is still written, its ``episode_indices`` empty: an older
+    run's file at ``out`` must not survive to be run by mistake, and LeRobot refuses to run an
+    empty deletion.
+
     Returns
     -------
-    The equivalent ``lerobot-edit-dataset`` command line.
+    The equivalent ``lerobot-edit-dataset`` command line, None when there is nothing to delete.
     """
     src = Path(src)
     layout = load_layout(src)
     removed = _removed(layout, removed_episodes)
-    if not removed:
-        raise DemoscrubError(f"{src}: no episodes to remove; LeRobot's delete_episodes needs one")
     repo_id = repo_id or f"local/{src.resolve().name}"
     config = {
         "repo_id": repo_id,
@@ -431,6 +433,8 @@ def write_lerobot_removal(
         "operation": {"type": "delete_episodes", "episode_indices": removed},
     }
     write_text(out, json.dumps(config, indent=2) + "\n")
+    if not removed:
+        return None
     return (
         f"lerobot-edit-dataset --repo_id={config['repo_id']} --root={config['root']} "
         f"--new_repo_id={config['new_repo_id']} --operation.type=delete_episodes "
