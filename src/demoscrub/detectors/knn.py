@@ -26,7 +26,7 @@ from demoscrub.valuation.knn_shapley import REFERENCE_BATCH, knn_shapley_values
 class KnnShapleyOptions:
     """``k``: neighbours the valued policy averages (5: a mean, not a lookup of one neighbour;
     not tuned, docs/detectors.md compares k = 1); ``batch_size``: reference demonstrations
-    scored at once (memory: a few arrays of batch_size x N x action-dimension floats)."""
+    scored at once (memory: a few arrays of batch_size x N numbers)."""
 
     k: int = 5
     batch_size: int = REFERENCE_BATCH
