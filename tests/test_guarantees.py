@@ -309,7 +309,10 @@ def _temporaries(folder: Path) -> list[str]:
 
 
 SLOW_WRITER = """
-import sys, time
+import signal, sys, time
+# Ctrl-C as a terminal delivers it, even where the tests run in the background (whose children
+# inherit SIGINT ignored).
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import demoscrub.data.io as io
 original = io.write_demoset
 def slow(demoset, path):
