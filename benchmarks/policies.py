@@ -25,6 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 import torch
+from error_kinds import cell  # the error-kind study's own cell format, beside this script
 
 from demoscrub.atomic import atomic_path
 from demoscrub.experiments.error_kinds import study_rows
@@ -140,12 +141,6 @@ def policy_table(
                 partial.to_csv(csv, mode="a", header=not rows, index=False)
             rows += cells
     return pd.DataFrame(rows)
-
-
-def cell(value) -> str:
-    if value is None or value != value:
-        return "–"
-    return f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
 def main() -> None:

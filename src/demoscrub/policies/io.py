@@ -141,21 +141,34 @@ def _load_estimator(path: Path) -> TrainedPolicy:
         model.estimator_ = payload["estimator"]
         model.state_mean_ = np.asarray(payload["state_mean"], dtype=np.float64)
         model.state_scale_ = np.asarray(payload["state_scale"], dtype=np.float64)
-        state_names = [str(n) for n in payload["state_names"]]
-        action_names = [str(n) for n in payload["action_names"]]
-        limits = payload["limiting_filter"]
-        limiting = None if limits is None else LimitingFilter.from_dict(limits)
+        recorded = _recorded(payload)
     except DemoscrubError as exc:
         raise DemoscrubError(f"{path}: damaged policy file: {exc}") from exc
     except KeyError as exc:
         raise DemoscrubError(f"{path}: damaged policy file: it lacks its {exc}") from exc
+    return _trained(path, model, recorded, payload.get("info", {}))
+
+
+def _recorded(payload: dict) -> tuple[list[str], list[str], LimitingFilter | None]:
+    """The state and action names and the limiting filter a policy file of either kind holds."""
+    limits = payload["limiting_filter"]
+    return (
+        [str(n) for n in payload["state_names"]],
+        [str(n) for n in payload["action_names"]],
+        None if limits is None else LimitingFilter.from_dict(limits),
+    )
+
+
+def _trained(path: Path, model: PolicyModel, recorded: tuple, info: dict) -> TrainedPolicy:
+    """The policy read from ``path``, refused when its names do not fit the model."""
+    state_names, action_names, limiting = recorded
     if len(state_names) != model.state_dim or len(action_names) != model.action_dim:
         raise DemoscrubError(
             f"{path}: damaged policy file: {len(state_names)} state and {len(action_names)} "
             f"action names for a policy of {model.state_dim} states and {model.action_dim} "
             "actions"
         )
-    return TrainedPolicy(model, state_names, action_names, limiting, payload.get("info", {}))
+    return TrainedPolicy(model, state_names, action_names, limiting, info)
 
 
 def load_policy(path: str | Path) -> TrainedPolicy:
@@ -177,10 +190,7 @@ def load_policy(path: str | Path) -> TrainedPolicy:
         config = dict(payload["config"])
         module = make_policy(payload["name"], **config)
         module.load_state_dict(payload["state_dict"])
-        state_names = [str(n) for n in payload["state_names"]]
-        action_names = [str(n) for n in payload["action_names"]]
-        limits = payload["limiting_filter"]
-        limiting = None if limits is None else LimitingFilter.from_dict(limits)
+        recorded = _recorded(payload)
     except DemoscrubError as exc:
         raise DemoscrubError(f"{path}: damaged policy file: {exc}") from exc
     except KeyError as exc:
@@ -188,11 +198,5 @@ def load_policy(path: str | Path) -> TrainedPolicy:
     except (TypeError, ValueError, RuntimeError) as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise DemoscrubError(f"{path}: damaged policy file: {reason}") from exc
-    if len(state_names) != module.state_dim or len(action_names) != module.action_dim:
-        raise DemoscrubError(
-            f"{path}: damaged policy file: {len(state_names)} state and {len(action_names)} "
-            f"action names for a policy of {module.state_dim} states and {module.action_dim} "
-            "actions"
-        )
     module.eval()
-    return TrainedPolicy(module, state_names, action_names, limiting, payload.get("info", {}))
+    return _trained(path, module, recorded, payload.get("info", {}))
