@@ -428,7 +428,9 @@ def test_sigterm_and_sighup_rest_the_robot_and_exit_128_plus_the_signal(served, 
         while motion.robotIsWakeUp() and time.monotonic() < signalled + 30.0:
             time.sleep(0.005)
         rested = time.monotonic() - signalled
-        out, err = run.communicate(timeout=30.0)
+        # Once rested the run closes its libqi session, which on a loaded machine was seen to
+        # take over 20 s (cli/robot.py, sim-nao's watchdog): the exit gets longer than that.
+        out, err = run.communicate(timeout=90.0)
         exited = time.monotonic() - signalled
     finally:
         if run.poll() is None:
