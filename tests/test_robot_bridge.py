@@ -3,6 +3,7 @@ plain floats on the wire, answers as arrays, and a RobotConnectionError (never a
 robot is unreachable, is not NAOqi, stops answering or goes away."""
 
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -15,6 +16,7 @@ from conftest import NEEDS_QI
 from demoscrub.cli.main import cli
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES
+from demoscrub.robot import bridge
 from demoscrub.robot.bridge import NaoBridge, RobotConnectionError, normalize_url, require_qi
 from demoscrub.robot.sim import STAND_INIT, SimulatedMotion, serve
 
@@ -233,3 +235,54 @@ def test_calls_outside_a_connection_say_so(served):
         robot.get_angles(JOINT_NAMES)
     with pytest.raises(RobotConnectionError, match="not connected"):
         robot.get_angles(JOINT_NAMES)
+
+
+class StuckSession:
+    """A qi session whose close waits until told to finish (libqi joining a busy thread)."""
+
+    def __init__(self):
+        self.release = threading.Event()
+        self.closed = threading.Event()
+
+    def close(self):
+        self.release.wait()
+        self.closed.set()
+
+
+def test_a_session_close_that_hangs_is_given_up_after_close_seconds(monkeypatch):
+    monkeypatch.setattr(bridge, "CLOSE_SECONDS", 0.3)
+    robot = NaoBridge("tcp://127.0.0.1:9559")
+    stuck = StuckSession()
+    robot._session = stuck
+    start = time.monotonic()
+    robot.close()
+    waited = time.monotonic() - start
+    assert 0.25 < waited < 5.0 and not stuck.closed.is_set()
+    robot.close()  # the bridge let go of the session: a second close does not wait again
+    assert time.monotonic() - start < waited + 0.2
+    stuck.release.set()
+    assert stuck.closed.wait(5.0)
+
+
+def test_a_session_that_closes_at_once_is_not_waited_for():
+    stuck = StuckSession()
+    stuck.release.set()
+    start = time.monotonic()
+    assert bridge.close_within(stuck, 30.0)
+    assert time.monotonic() - start < 5.0 and stuck.closed.is_set()
+
+
+@NEEDS_QI
+@pytest.mark.parametrize(("argv", "status", "line"), [
+    (["evaluate", "missing.pt", "missing.csv"], 2, "demoscrub: error:"),
+    (["--version"], 0, "version"),
+])
+def test_the_program_keeps_its_exit_status_where_libqi_is_loaded(tmp_path, argv, status, line):
+    # With qi imported the program leaves without the interpreter's shutdown: the exit status and
+    # every line printed must survive that.
+    script = ("import sys, qi\nfrom demoscrub.cli.main import main\n"
+              f"sys.argv = ['demoscrub'] + {argv!r}\nmain()\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)
+    assert done.returncode == status
+    assert line in done.stdout + done.stderr

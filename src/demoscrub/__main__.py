@@ -1,4 +1,4 @@
-from demoscrub.cli.main import cli
+from demoscrub.cli.main import main
 
 if __name__ == "__main__":
-    cli(prog_name="demoscrub")
+    main()

@@ -66,3 +66,18 @@ def _register() -> None:
 
 
 _register()
+
+
+def main() -> None:
+    """The ``demoscrub`` program. A run that loaded libqi (the robot commands) leaves without the
+    interpreter's shutdown, which libqi's threads can hang (see ``cli.process.leave``)."""
+    try:
+        cli(prog_name="demoscrub")
+        status = 0
+    except SystemExit as done:
+        status = done.code
+    if "qi" in sys.modules:
+        from demoscrub.cli.process import leave
+
+        leave(status)
+    sys.exit(status)

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -17,10 +15,11 @@ import click
 from demoscrub.atomic import atomic_path
 from demoscrub.cli.options import Finite
 from demoscrub.cli.paths import Command, Input, Output
+from demoscrub.cli.process import leave
 from demoscrub.cli.signals import Terminated
 from demoscrub.nao.keypoints import Keypoints
 from demoscrub.progress import progress_bar
-from demoscrub.robot.bridge import NaoBridge
+from demoscrub.robot.bridge import NaoBridge, close_within
 from demoscrub.robot.imitation import STOP_SIGNALS, FrameOutcome, imitate, robot_policy
 from demoscrub.robot.perception.sources import Frame, open_source
 from demoscrub.robot.sim import SimulatedMotion, SimulatedRobot, posture_changes, serve
@@ -173,25 +172,11 @@ def sim_nao_command(port, host, render_dir, render_every):
             click.echo("simulated Nao stopped", err=True)
     finally:
         # Stopping already: a second signal must neither skip the close nor print a traceback.
-        # Closing waits for libqi's threads; on a loaded machine that was seen to take over 20 s,
-        # so the process leaves after SESSION_CLOSE_SECONDS whether or not the close returned.
         for signum in STOP_SIGNALS:
             signal.signal(signum, signal.SIG_IGN)
-        watchdog = threading.Timer(SESSION_CLOSE_SECONDS, _leave, args=(status,))
-        watchdog.daemon = True
-        watchdog.start()
-        session.close()
-    _leave(status)
+        close_within(session, SESSION_CLOSE_SECONDS)
+    leave(status)
 
 
 #: The longest sim-nao waits for its qi session to close once stopped.
 SESSION_CLOSE_SECONDS = 3.0
-
-
-def _leave(status: int) -> None:
-    """Exit now with ``status``. libqi's worker threads can still be inside Python while the
-    interpreter finalises, which aborts the process; nothing is left to clean up once the session
-    is closed (or given up on), so the interpreter's shutdown is skipped."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(status)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 import socket
+import threading
 import time
 from collections.abc import Callable, Sequence
 from types import ModuleType
@@ -24,6 +25,11 @@ DEFAULT_PORT = 9559
 #: answers in milliseconds; a server that accepts connections but does not speak qi never does.
 HANDSHAKE_SECONDS = 1.5
 HANDSHAKE_ROUND_TRIPS = 4
+
+#: The longest :meth:`NaoBridge.close` waits for libqi to close a session. Closing joins libqi's
+#: threads; on a loaded machine that was seen to take over 20 s (and once never to return), and
+#: nothing waits on the session after a run, so it is left to finish on its own.
+CLOSE_SECONDS = 5.0
 
 # Messages libqi gives when the peer or its service went away, as opposed to a refused command.
 _CONNECTION_LOST = (
@@ -167,7 +173,7 @@ class NaoBridge(Robot):
                 session.service("ALMotion", _async=True), self.timeout, self._unreachable
             )
         except BaseException:
-            session.close()
+            close_within(session, CLOSE_SECONDS)
             raise
         self._session = session
         return self
@@ -197,10 +203,11 @@ class NaoBridge(Robot):
         )
 
     def close(self) -> None:
-        """Close the session; safe to call twice or after the connection dropped."""
+        """Close the session, waiting at most :data:`CLOSE_SECONDS`; safe to call twice or after
+        the connection dropped."""
         session, self._session, self._motion = self._session, None, None
         if session is not None:
-            session.close()
+            close_within(session, CLOSE_SECONDS)
 
     def __enter__(self) -> NaoBridge:
         return self if self._motion is not None else self.connect()
@@ -226,6 +233,16 @@ class NaoBridge(Robot):
     @staticmethod
     def _ms(seconds: float) -> int:
         return max(1, round(seconds * 1000))
+
+
+def close_within(session, seconds: float) -> bool:
+    """Close a qi ``session`` on a daemon thread and wait at most ``seconds`` for it; whether it
+    closed in time. The wait releases the interpreter lock, which a libqi thread may need to
+    finish, so closing from the main thread itself could wait forever."""
+    closer = threading.Thread(target=session.close, name="qi-session-close", daemon=True)
+    closer.start()
+    closer.join(seconds)
+    return not closer.is_alive()
 
 
 def _wait(future, seconds: float, failure: Callable[[str], RobotConnectionError]):
