@@ -229,3 +229,24 @@ def test_a_real_process_prints_no_traceback(tmp_path):
         result.stderr.strip()
         == f"demoscrub: error: {tmp_path / 'none.csv'}: no such file or folder"
     )
+
+
+def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
+    for name, bad_frac in (("clean", 0.0), ("bad", 0.1)):
+        train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=bad_frac, seed=5)
+        write_demoset(train, tmp_path / f"{name}.csv")
+        write_demoset(ref, tmp_path / f"{name}_ref.csv")
+    nothing = run("clean", tmp_path / "clean.csv", tmp_path / "clean_ref.csv", "--policy",
+                  "linear", "--seed", "1", "--out", tmp_path / "out.csv")
+    assert nothing.exit_code == 0, nothing.output
+    assert "auto: chose to remove nothing (rows ranked by cv-residual) on 60 held-out" in (
+        nothing.output)
+    assert "cv-residual scores: negative proportion" in nothing.output
+    assert "removed 0 of 300" in nothing.output
+    some = run("clean", tmp_path / "bad.csv", tmp_path / "bad_ref.csv", "--policy", "linear",
+               "--seed", "1", "--out", tmp_path / "out.csv")
+    assert some.exit_code == 0, some.output
+    chose = next(line for line in some.output.splitlines() if line.startswith("auto: chose"))
+    detector = chose.split()[2]
+    assert detector != "to" and f"{detector} scores: negative proportion" in some.output
+    assert "validation loss: removing nothing" in some.output

@@ -7,7 +7,14 @@ import numpy as np
 from conftest import make_sets
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.select import auto, choose, split_reference, standard_error
+from demoscrub.detectors.select import (
+    AutoOptions,
+    auto,
+    candidate_scores,
+    choose,
+    split_reference,
+    standard_error,
+)
 from demoscrub.pipeline import clean, fit_policy
 
 
@@ -127,3 +134,16 @@ def test_a_reference_set_of_one_episode_is_split_by_rows():
     one = DemoSet(ref.states, ref.actions, episodes=np.zeros(len(ref), dtype=int))
     anchor, validation = split_reference(one, 0.5, seed=0)
     assert len(anchor) == len(validation) == 20
+
+
+def test_when_nothing_earns_removal_the_rows_are_ranked_by_the_held_out_residual():
+    train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=5)
+    policy, _ = fit_policy(train, "linear")
+    scores = auto(policy, train, ref, seed=1)
+    d = scores.diagnostics
+    assert d["chosen"] == "none" and d["n_removed_chosen"] == 0
+    assert d["scored_by"] == "cv-residual"
+    anchor, _ = split_reference(ref, AutoOptions().validation_share, seed=1)
+    expected = candidate_scores(policy, train, anchor, AutoOptions(), seed=1, quiet=True)
+    np.testing.assert_array_equal(scores.score, expected["cv-residual"])
+    assert d["n_negative"] == int((expected["cv-residual"] < 0).sum())

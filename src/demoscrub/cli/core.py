@@ -782,7 +782,7 @@ def clean(
         as_json,
         [
             *_choice_lines(outcome.scores.diagnostics),
-            f"{outcome.scores.diagnostics.get('chosen', detector)} scores: negative proportion "
+            f"{outcome.scores.diagnostics.get('scored_by', detector)} scores: negative proportion "
             f"r = {h.r_before:.4f} before, {h.r_after:.4f} after (alpha = {outcome.alpha:g})"
             + (" with the teacher's verdicts" if decisions is not None else ""),
             f"removed {len(h.removed)} of {h.n_total} {unit} ({n_removed_rows} rows); "
@@ -800,10 +800,13 @@ def _choice_lines(d: dict) -> list[str]:
         return []  # nothing was chosen: the fallback's warning says why
     best = min(d["candidates"], key=lambda c: c["validation_loss"])
     none = next(c for c in d["candidates"] if c["detector"] == "none")
+    chose = (
+        f"to remove nothing (rows ranked by {d['scored_by']})" if d["chosen"] == "none"
+        else f"{d['chosen']} at alpha {d['alpha']:g} ({d['n_removed_chosen']} rows)"
+    )
     lines = [
-        f"auto: chose {d['chosen']} at alpha {d['alpha']:g} ({d['n_removed_chosen']} rows) on "
-        f"{d['n_validation']} held-out reference demonstrations, {d['refits']} re-fits in "
-        f"{d['seconds']['total']:.1f} s",
+        f"auto: chose {chose} on {d['n_validation']} held-out reference demonstrations, "
+        f"{d['refits']} re-fits in {d['seconds']['total']:.1f} s",
         f"  validation loss: removing nothing {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",

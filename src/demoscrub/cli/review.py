@@ -208,7 +208,7 @@ def review(
             aggregate=aggregate, seed=seed, quiet=quiet, detector_options=options,
         )
         scores, alpha = outcome.scores.score, outcome.alpha
-        scored_by = outcome.scores.diagnostics.get("chosen", detector)
+        scored_by = outcome.scores.diagnostics.get("scored_by", detector)
     ranked = rank_items(data, scores, alpha=alpha, group_by=grouping, aggregate=aggregate,
                         detector=scored_by)
     predicted = None if policy is None else policy.predict(data.states)

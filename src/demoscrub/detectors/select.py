@@ -62,6 +62,8 @@ CANDIDATES = (
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
 PAPER_ALPHA = 0.10
+#: The scores reported when removing nothing is chosen (and the fallback's detector).
+RANKING_WHEN_NONE = "cv-residual"
 
 
 @dataclass(frozen=True)
@@ -212,7 +214,9 @@ def auto(
     seed: int = 0,
     quiet: bool = True,
 ) -> Scores:
-    """The chosen candidate's scores; ``diagnostics["alpha"]`` is the chosen alpha and
+    """The chosen candidate's scores; ``diagnostics["chosen"]`` names it (``"none"`` when removing
+    nothing is chosen, and the rows are then ranked by :data:`RANKING_WHEN_NONE`, named by
+    ``diagnostics["scored_by"]``), ``diagnostics["alpha"]`` is the chosen alpha and
     ``diagnostics["candidates"]`` every proposal's validation loss (module docstring). With fewer
     than 2 x :data:`MIN_VALIDATION` reference demonstrations there is nothing to choose on:
     ``cv-residual`` at the paper's alpha, with a warning."""
@@ -227,7 +231,8 @@ def auto(
             seed=seed, quiet=quiet,
         )
         fallback.diagnostics |= {
-            "chosen": "cv-residual",
+            "chosen": RANKING_WHEN_NONE,
+            "scored_by": RANKING_WHEN_NONE,
             "alpha": PAPER_ALPHA,
             "warnings": [
                 f"{len(reference)} reference demonstrations are too few to hold out "
@@ -260,13 +265,11 @@ def auto(
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     chosen_key = choose(losses, removed, validation_clusters(validation))
     name, alpha = proposals[chosen_key][0]
-    if name == "none":
-        # Nothing earns its removal: report the best detector's scores, handled at alpha 1.
-        best = min(
-            (k for k in losses if proposals[k][0][0] != "none"),
-            key=lambda k: losses[k].mean(), default=None,
-        )
-        name = proposals[best][0][0] if best is not None else next(iter(scores))
+    # Nothing earning its removal says nothing about which ranking is right: the rows are then
+    # ranked by the held-out residual, the detector used when there is nothing to choose on.
+    scored_by = name if name != "none" else (
+        RANKING_WHEN_NONE if RANKING_WHEN_NONE in scores else next(iter(scores))
+    )
     table = [
         {
             "detector": detector,
@@ -279,13 +282,14 @@ def auto(
     ]
     diagnostics = {
         "chosen": name,
+        "scored_by": scored_by,
         "alpha": alpha,
         "n_removed_chosen": removed[chosen_key],
         "candidates": table,
         "n_anchor": len(anchor),
         "n_validation": len(validation),
         "refits": len(masks),
-        "n_negative": int((scores[name] < 0).sum()),
+        "n_negative": int((scores[scored_by] < 0).sum()),
         "seconds": {"total": time.perf_counter() - start},
     }
-    return Scores(scores[name], diagnostics)
+    return Scores(scores[scored_by], diagnostics)
