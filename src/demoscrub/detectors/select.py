@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -162,6 +163,26 @@ def candidate_scores(
     return {name: scores[name] for name in options.candidates if name in scores}
 
 
+def propose(
+    scores: dict[str, np.ndarray], alphas, labels: np.ndarray | None, n: int
+) -> tuple[dict[tuple, list[tuple[str, float]]], dict[tuple, np.ndarray]]:
+    """Every distinct removal the candidates propose at each alpha, and removing nothing: per
+    removal (the tuple of removed rows) the (detector, alpha) pairs proposing it, and its mask.
+    A removal of every row is no proposal."""
+    nothing = np.zeros(n, dtype=bool)
+    proposals: dict[tuple, list[tuple[str, float]]] = {(): [("none", 1.0)]}
+    masks: dict[tuple, np.ndarray] = {(): nothing}
+    for name, values in scores.items():
+        for alpha in alphas:
+            mask = removal(values, alpha, labels)
+            if mask.all():
+                continue
+            key = tuple(np.flatnonzero(mask))
+            proposals.setdefault(key, []).append((name, alpha))
+            masks[key] = mask
+    return proposals, masks
+
+
 def _validation_losses(policy, train, keep, validation, options, l2) -> np.ndarray:
     module, _ = refit_model(
         policy.module, train.states[keep], train.actions[keep], l2=l2,
@@ -205,6 +226,30 @@ def choose(
     return min(within, key=lambda key: (removed[key], losses[key].mean()))
 
 
+def significance_bound(proposals: int, level: float = 0.05) -> float:
+    """The one-sided Bonferroni bound in standard errors: a gain beyond it from any of
+    ``proposals`` removals happens by chance with probability at most ``level``."""
+    return NormalDist().inv_cdf(1 - level / max(1, proposals))
+
+
+def choose_gated(
+    losses: dict[tuple, np.ndarray],
+    removed: dict[tuple, int],
+    clusters: np.ndarray | None = None,
+    level: float = 0.05,
+) -> tuple:
+    """:func:`choose` among the removals whose gain over removing nothing (the key ``()``)
+    exceeds :func:`significance_bound` standard errors; removing nothing when none does."""
+    none = losses[()]
+    bound = significance_bound(len(losses) - 1, level)
+    earned = {}
+    for key, values in losses.items():
+        gain = none - values
+        if key == () or gain.mean() > bound * standard_error(gain, clusters):
+            earned[key] = values
+    return choose(earned, removed, clusters)
+
+
 def auto(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -243,19 +288,7 @@ def auto(
         return fallback
     scores = candidate_scores(policy, train, anchor, options, seed, quiet)
     labels = train.labels(options.group_by) if options.group_by else None
-    proposals: dict[tuple, list[tuple[str, float]]] = {}
-    masks: dict[tuple, np.ndarray] = {}
-    nothing = np.zeros(len(train), dtype=bool)
-    key = tuple(np.flatnonzero(nothing))
-    proposals[key], masks[key] = [("none", 1.0)], nothing
-    for name, values in scores.items():
-        for alpha in options.alphas:
-            mask = removal(values, alpha, labels)
-            if mask.all():
-                continue
-            key = tuple(np.flatnonzero(mask))
-            proposals.setdefault(key, []).append((name, alpha))
-            masks[key] = mask
+    proposals, masks = propose(scores, options.alphas, labels, len(train))
     l2 = policy_l2(policy)
     losses = {}
     with progress_bar("choosing the detector (re-fits)", len(masks), quiet) as bar:

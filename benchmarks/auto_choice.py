@@ -1,0 +1,180 @@
+"""How `auto` chooses, judged by the policies its proposals give: per generated set (regime, error
+kinds, misleading share; clean sets at several seeds), every proposal's removal (size, precision,
+recall), its held-out reference loss against removing nothing (in standard errors) and the test
+PCR of its warm-started re-fit; then what each choice rule picks from the same proposals:
+
+- ``one-se``: the fewest removals within one standard error of the best validation loss (the
+  rule `auto` used through session 5);
+- ``gated``: the same, among the removals that beat removing nothing by more than the one-sided
+  Bonferroni bound z(0.05 / K) standard errors, K the number of removals proposed (none beating
+  it: remove nothing);
+- ``best``: the lowest validation loss.
+
+Test data is only read to judge; no rule sees it. Writes the per-proposal rows with ``--csv``.
+
+    .venv/bin/python benchmarks/auto_choice.py [--regimes sessions] [--kinds glitch lag] [--csv f]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import pandas as pd
+
+from demoscrub.atomic import atomic_path
+from demoscrub.detectors.residual import demonstration_losses
+from demoscrub.detectors.select import (
+    AutoOptions,
+    candidate_scores,
+    choose,
+    choose_gated,
+    propose,
+    split_reference,
+    standard_error,
+    validation_clusters,
+)
+from demoscrub.experiments.generator import ERROR_KINDS, check_errors, generate_benchmark
+from demoscrub.metrics import gap_recovered, pcr
+from demoscrub.policies.fit import derivation_for, fit_policy, policy_l2, refit_model
+from demoscrub.policies.io import TrainedPolicy
+
+RULES = ("one-se", "gated", "best")
+
+
+def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
+    """(validation losses, test PCR) of a warm-started re-fit on the rows ``keep``."""
+    module, _ = refit_model(base.module, train.states[keep], train.actions[keep], l2=l2,
+                            max_iter=options.refit_max_iter)
+    policy = TrainedPolicy(module, base.state_names, base.action_names, base.limiting_filter)
+    losses = demonstration_losses(module, validation.states, validation.actions,
+                                  options.batch_size)
+    return losses, pcr(policy.predict(test.states), test.actions)
+
+
+def study_set(regime, errors, share, seed, policy_name, bench=None):
+    """Per-proposal rows and per-rule rows for one set."""
+    bench = bench or generate_benchmark(regime, small=True, seed=seed, errors=errors)
+    train = bench.clean if share == 0 else bench.corrupted[share]
+    misleading = (np.zeros(len(train), bool) if share == 0
+                  else bench.labels[share]["misleading"].to_numpy() == 1)
+    options = AutoOptions()
+    start = time.perf_counter()
+    base, _ = fit_policy(train, policy_name, seed=seed, **derivation_for(False))
+    anchor, validation = split_reference(bench.reference, options.validation_share, seed)
+    scores = candidate_scores(base, train, anchor, options, seed, quiet=True)
+    proposals, masks = propose(scores, options.alphas, None, len(train))
+    l2 = policy_l2(base)
+    losses, pcrs = {}, {}
+    for key, mask in masks.items():
+        losses[key], pcrs[key] = refit_pcr(base, train, ~mask, validation, bench.test, options, l2)
+    _, oracle = refit_pcr(base, train, ~misleading, validation, bench.test, options, l2)
+    clusters = validation_clusters(validation)
+    none = losses[()]
+    label = {"regime": regime, "errors": "+".join(errors) if share else "clean",
+             "share": share, "seed": seed, "n_train": len(train),
+             "n_misleading": int(misleading.sum())}
+    rows = []
+    for key, mask in masks.items():
+        difference = none - losses[key]
+        se = standard_error(difference, clusters)
+        rows.append(label | {
+            "proposal": " ".join(f"{n}@{a:g}" for n, a in proposals[key]),
+            "n_removed": int(mask.sum()),
+            "precision": float(misleading[mask].mean()) if mask.any() else None,
+            "recall": float(mask[misleading].mean()) if misleading.any() else None,
+            "gain_se": float(difference.mean() / se) if se > 0 else 0.0,
+            "pcr": pcrs[key], "pcr_none": pcrs[()], "pcr_oracle": oracle,
+        })
+    removed = {key: int(mask.sum()) for key, mask in masks.items()}
+    picks = {
+        "one-se": choose(losses, removed, clusters),
+        "gated": choose_gated(losses, removed, clusters),
+        "best": min(losses, key=lambda k: losses[k].mean()),
+    }
+    chosen = []
+    for rule, key in picks.items():
+        mask = masks[key]
+        chosen.append(label | {
+            "rule": rule, "proposal": proposals[key][0][0], "n_removed": int(mask.sum()),
+            "precision": float(misleading[mask].mean()) if mask.any() else None,
+            "recall": float(mask[misleading].mean()) if misleading.any() else None,
+            "pcr_none": pcrs[()], "pcr": pcrs[key], "pcr_oracle": oracle,
+            "gap_recovered": gap_recovered(pcrs[()], pcrs[key], oracle, 2.0),
+            "refits": len(masks), "seconds": time.perf_counter() - start,
+        })
+    return rows, chosen
+
+
+def cell(value) -> str:
+    if value is None or value != value:
+        return "–"
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--regimes", nargs="+", default=["iid", "sessions"])
+    parser.add_argument("--kinds", nargs="+", default=list(ERROR_KINDS), choices=ERROR_KINDS)
+    parser.add_argument("--shares", nargs="+", type=float, default=[0.08, 0.32])
+    parser.add_argument("--clean-seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy", default="nao-imitation")
+    parser.add_argument("--no-mixed", action="store_true")
+    parser.add_argument("--csv", help="write every proposal's row here")
+    parser.add_argument("--rules-csv", help="write every rule's choice here")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    rows, chosen = [], []
+    for regime in args.regimes:
+        kinds = [k for k in args.kinds if not (regime == "iid" and k == "lag")]
+        jobs = [(k,) for k in kinds] + ([] if args.no_mixed or len(kinds) < 2 else [tuple(kinds)])
+        for seed in args.clean_seeds:
+            r, c = study_set(regime, ("glitch",), 0, seed, args.policy)
+            rows += r
+            chosen += c
+            print(f"{regime} clean seed {seed}: " + ", ".join(
+                f"{x['rule']} {x['n_removed']}" for x in c), flush=True)
+        for errors in jobs:
+            errors = check_errors(errors, regime)
+            bench = generate_benchmark(regime, small=True, seed=args.seed, errors=errors)
+            for share in args.shares:
+                r, c = study_set(regime, errors, share, args.seed, args.policy, bench)
+                rows += r
+                chosen += c
+                print(f"{regime} {'+'.join(errors)} {share:g}: " + ", ".join(
+                    f"{x['rule']} {x['n_removed']} (prec {cell(x['precision'])}, pcr "
+                    f"{x['pcr']:.1f}/{x['pcr_oracle']:.1f} from {x['pcr_none']:.1f})" for x in c),
+                    flush=True)
+    table = pd.DataFrame(chosen)
+    print()
+    print("| regime | errors | share | seed | " + " | ".join(
+        f"{r}: removed, precision, PCR" for r in RULES) + " | none / oracle PCR |")
+    print("|" + "---|" * (5 + len(RULES)))
+    for _, group in table.groupby(["regime", "errors", "share", "seed"], sort=False):
+        first = group.iloc[0]
+        cells = [f"{int(g.n_removed)}, {cell(g.precision)}, {g.pcr:.1f}"
+                 for _, g in group.set_index("rule").loc[list(RULES)].iterrows()]
+        print(f"| {first.regime} | {first.errors} | {first.share:g} | {first.seed} | "
+              + " | ".join(cells) + f" | {first.pcr_none:.1f} / {first.pcr_oracle:.1f} |")
+    print()
+    for rule in RULES:
+        t = table[table.rule == rule]
+        clean = t[t.share == 0]
+        bad = t[t.share > 0]
+        lost = 100 * clean.n_removed / clean.n_train
+        print(f"{rule}: clean sets lose {lost.mean():.2f} % on average "
+              f"(max {clean.n_removed.max()}); with errors mean PCR {bad.pcr.mean():.2f} "
+              f"(none {bad.pcr_none.mean():.2f}, oracle {bad.pcr_oracle.mean():.2f}), mean "
+              f"precision {bad.precision.mean():.3f}, mean removed {bad.n_removed.mean():.0f} "
+              f"of {bad.n_misleading.mean():.0f} misleading")
+    print(f"\n{time.perf_counter() - start:.0f} s")
+    for path, frame in ((args.csv, pd.DataFrame(rows)), (args.rules_csv, table)):
+        if path:
+            with atomic_path(path) as target:
+                frame.to_csv(target, index=False)
+
+
+if __name__ == "__main__":
+    main()
