@@ -18,6 +18,7 @@ Test data is only read to judge; no rule sees it. Writes the per-proposal rows w
 from __future__ import annotations
 
 import argparse
+import pickle
 import time
 
 import numpy as np
@@ -53,13 +54,14 @@ def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
     return losses, pcr(policy.predict(test.states), test.actions)
 
 
-def study_set(regime, errors, share, seed, policy_name, bench=None):
-    """Per-proposal rows and per-rule rows for one set."""
+def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None):
+    """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
+    every proposal's detectors, mask, validation losses and re-fit PCR."""
     bench = bench or generate_benchmark(regime, small=True, seed=seed, errors=errors)
     train = bench.clean if share == 0 else bench.corrupted[share]
     misleading = (np.zeros(len(train), bool) if share == 0
                   else bench.labels[share]["misleading"].to_numpy() == 1)
-    options = AutoOptions()
+    options = AutoOptions() if refit_iter is None else AutoOptions(refit_max_iter=refit_iter)
     start = time.perf_counter()
     base, _ = fit_policy(train, policy_name, seed=seed, **derivation_for(False))
     anchor, validation = split_reference(bench.reference, options.validation_share, seed)
@@ -87,6 +89,10 @@ def study_set(regime, errors, share, seed, policy_name, bench=None):
             "gain_se": float(difference.mean() / se) if se > 0 else 0.0,
             "pcr": pcrs[key], "pcr_none": pcrs[()], "pcr_oracle": oracle,
         })
+    if keep is not None:
+        keep.append(label | {"proposals": proposals, "masks": masks, "losses": losses,
+                             "pcrs": pcrs, "oracle": oracle, "misleading": misleading,
+                             "clusters": clusters})
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     picks = {
         "one-se": choose(losses, removed, clusters),
@@ -124,14 +130,17 @@ def main() -> None:
     parser.add_argument("--no-mixed", action="store_true")
     parser.add_argument("--csv", help="write every proposal's row here")
     parser.add_argument("--rules-csv", help="write every rule's choice here")
+    parser.add_argument("--evidence", help="pickle every set's raw evidence here")
+    parser.add_argument("--refit-iter", type=int, help="L-BFGS iterations of each re-fit")
     args = parser.parse_args()
     start = time.perf_counter()
-    rows, chosen = [], []
+    rows, chosen, evidence = [], [], []
     for regime in args.regimes:
         kinds = [k for k in args.kinds if not (regime == "iid" and k == "lag")]
         jobs = [(k,) for k in kinds] + ([] if args.no_mixed or len(kinds) < 2 else [tuple(kinds)])
         for seed in args.clean_seeds:
-            r, c = study_set(regime, ("glitch",), 0, seed, args.policy)
+            r, c = study_set(regime, ("glitch",), 0, seed, args.policy, keep=evidence,
+                             refit_iter=args.refit_iter)
             rows += r
             chosen += c
             print(f"{regime} clean seed {seed}: " + ", ".join(
@@ -140,7 +149,8 @@ def main() -> None:
             errors = check_errors(errors, regime)
             bench = generate_benchmark(regime, small=True, seed=args.seed, errors=errors)
             for share in args.shares:
-                r, c = study_set(regime, errors, share, args.seed, args.policy, bench)
+                r, c = study_set(regime, errors, share, args.seed, args.policy, bench, evidence,
+                                 args.refit_iter)
                 rows += r
                 chosen += c
                 print(f"{regime} {'+'.join(errors)} {share:g}: " + ", ".join(
@@ -174,6 +184,9 @@ def main() -> None:
         if path:
             with atomic_path(path) as target:
                 frame.to_csv(target, index=False)
+    if args.evidence:
+        with atomic_path(args.evidence) as target, open(target, "wb") as out:
+            pickle.dump(evidence, out)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,8 @@ from demoscrub.detectors.select import (
     auto,
     candidate_scores,
     choose,
+    choose_gated,
+    significance_bound,
     split_reference,
     standard_error,
 )
@@ -147,3 +149,26 @@ def test_when_nothing_earns_removal_the_rows_are_ranked_by_the_held_out_residual
     expected = candidate_scores(policy, train, anchor, AutoOptions(), seed=1, quiet=True)
     np.testing.assert_array_equal(scores.score, expected["cv-residual"])
     assert d["n_negative"] == int((expected["cv-residual"] < 0).sum())
+
+
+def gain_of(t: float, n: int = 100) -> np.ndarray:
+    """Per-row gains over removing nothing whose mean is ``t`` row-level standard errors."""
+    noise = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+    return noise + t * noise.std(ddof=1) / np.sqrt(n)
+
+
+def test_the_gate_keeps_everything_unless_a_removal_beats_nothing_by_the_bound():
+    none = np.full(100, 5.0)
+    bound = significance_bound(1)  # one removal proposed: the one-sided 5 % bound
+    assert np.isclose(bound, 1.6448536, atol=1e-6)
+    for t, earned in ((0.5 * bound, False), (1.01 * bound, True), (3 * bound, True)):
+        losses = {(): none, (7,): none - gain_of(t)}
+        assert np.isclose(standard_error(gain_of(t), None) * t, gain_of(t).mean())
+        # The one-standard-error rule alone removes as soon as the gain passes one error.
+        assert choose(losses, {(): 0, (7,): 1}) == ((7,) if t > 1 else ())
+        assert choose_gated(losses, {(): 0, (7,): 1}) == ((7,) if earned else ())
+
+
+def test_the_bound_grows_with_the_number_of_removals_proposed():
+    bounds = [significance_bound(k) for k in (1, 5, 20)]
+    assert bounds == sorted(bounds) and np.isclose(bounds[2], 2.8070338, atol=1e-6)
