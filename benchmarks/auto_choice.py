@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 import pandas as pd
+from error_kinds import cell  # the sibling script (benchmarks/ is on the path when run)
 
 from demoscrub.atomic import atomic_path
 from demoscrub.detectors.residual import demonstration_losses
@@ -111,12 +112,6 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
             "refits": len(masks), "seconds": time.perf_counter() - start,
         })
     return rows, chosen
-
-
-def cell(value) -> str:
-    if value is None or value != value:
-        return "–"
-    return f"{value:.3g}" if isinstance(value, float) else str(value)
 
 
 def main() -> None:
