@@ -5,6 +5,7 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
 
 - ``one-se``: the fewest removals within one standard error of the best validation loss (the
   rule `auto` used through session 5);
+- ``z2``: the same, among the removals that beat removing nothing by two standard errors;
 - ``gated``: the same, among the removals that beat removing nothing by more than the one-sided
   Bonferroni bound z(0.05 / K) standard errors, K the number of removals proposed (none beating
   it: remove nothing);
@@ -42,7 +43,7 @@ from demoscrub.metrics import gap_recovered, pcr
 from demoscrub.policies.fit import derivation_for, fit_policy, policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
 
-RULES = ("one-se", "gated", "best")
+RULES = ("one-se", "z2", "gated", "best")
 
 
 def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
@@ -55,7 +56,8 @@ def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
     return losses, pcr(policy.predict(test.states), test.actions)
 
 
-def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None):
+def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
+              retrain=False):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
     bench = bench or generate_benchmark(regime, small=True, seed=seed, errors=errors)
@@ -97,13 +99,32 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     picks = {
         "one-se": choose(losses, removed, clusters),
+        "z2": choose_gated(losses, removed, clusters, bound=2.0),
         "gated": choose_gated(losses, removed, clusters),
         "best": min(losses, key=lambda k: losses[k].mean()),
     }
+    derived = {}
+
+    def rederived(mask):
+        """Test PCR of a policy derived afresh on the rows not in mask (float32 L-BFGS, as for
+        every detector but ``paper``: a third of the float64 polished derivation's time)."""
+        key = mask.tobytes()
+        if key not in derived:
+            policy, _ = fit_policy(train.subset(~mask), policy_name, seed=seed,
+                                   **derivation_for(False))
+            derived[key] = pcr(policy.predict(bench.test.states), bench.test.actions)
+        return derived[key]
+
     chosen = []
     for rule, key in picks.items():
         mask = masks[key]
-        chosen.append(label | {
+        full = {}
+        if retrain:
+            full = {"derived_none": rederived(masks[()]), "derived": rederived(mask),
+                    "derived_oracle": rederived(misleading)}
+            full["derived_gap"] = gap_recovered(full["derived_none"], full["derived"],
+                                                full["derived_oracle"], 2.0)
+        chosen.append(label | full | {
             "rule": rule, "proposal": proposals[key][0][0], "n_removed": int(mask.sum()),
             "precision": float(misleading[mask].mean()) if mask.any() else None,
             "recall": float(mask[misleading].mean()) if misleading.any() else None,
@@ -119,23 +140,27 @@ def main() -> None:
     parser.add_argument("--regimes", nargs="+", default=["iid", "sessions"])
     parser.add_argument("--kinds", nargs="+", default=list(ERROR_KINDS), choices=ERROR_KINDS)
     parser.add_argument("--shares", nargs="+", type=float, default=[0.08, 0.32])
-    parser.add_argument("--clean-seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--clean-seeds", nargs="*", type=int, default=[0, 1, 2])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--policy", default="nao-imitation")
     parser.add_argument("--no-mixed", action="store_true")
+    parser.add_argument("--mixed-only", action="store_true", help="only the mixture of --kinds")
     parser.add_argument("--csv", help="write every proposal's row here")
     parser.add_argument("--rules-csv", help="write every rule's choice here")
     parser.add_argument("--evidence", help="pickle every set's raw evidence here")
     parser.add_argument("--refit-iter", type=int, help="L-BFGS iterations of each re-fit")
+    parser.add_argument("--retrain", action="store_true",
+                        help="also derive each rule's choice in full and report its test PCR")
     args = parser.parse_args()
     start = time.perf_counter()
     rows, chosen, evidence = [], [], []
     for regime in args.regimes:
         kinds = [k for k in args.kinds if not (regime == "iid" and k == "lag")]
-        jobs = [(k,) for k in kinds] + ([] if args.no_mixed or len(kinds) < 2 else [tuple(kinds)])
+        jobs = [] if args.mixed_only else [(k,) for k in kinds]
+        jobs += [] if args.no_mixed or len(kinds) < 2 else [tuple(kinds)]
         for seed in args.clean_seeds:
             r, c = study_set(regime, ("glitch",), 0, seed, args.policy, keep=evidence,
-                             refit_iter=args.refit_iter)
+                             refit_iter=args.refit_iter, retrain=args.retrain)
             rows += r
             chosen += c
             print(f"{regime} clean seed {seed}: " + ", ".join(
@@ -145,7 +170,7 @@ def main() -> None:
             bench = generate_benchmark(regime, small=True, seed=args.seed, errors=errors)
             for share in args.shares:
                 r, c = study_set(regime, errors, share, args.seed, args.policy, bench, evidence,
-                                 args.refit_iter)
+                                 args.refit_iter, args.retrain)
                 rows += r
                 chosen += c
                 print(f"{regime} {'+'.join(errors)} {share:g}: " + ", ".join(
@@ -174,6 +199,12 @@ def main() -> None:
               f"(none {bad.pcr_none.mean():.2f}, oracle {bad.pcr_oracle.mean():.2f}), mean "
               f"precision {bad.precision.mean():.3f}, mean removed {bad.n_removed.mean():.0f} "
               f"of {bad.n_misleading.mean():.0f} misleading")
+        if "derived" in t:
+            print(f"  derived in full: clean sets PCR {clean.derived.mean():.2f} (none "
+                  f"{clean.derived_none.mean():.2f}); with errors PCR {bad.derived.mean():.2f} "
+                  f"(none {bad.derived_none.mean():.2f}, oracle {bad.derived_oracle.mean():.2f}),"
+                  f" gap recovered {bad.derived_gap.mean():.3f} (least "
+                  f"{bad.derived_gap.min():.3f})")
     print(f"\n{time.perf_counter() - start:.0f} s")
     for path, frame in ((args.csv, pd.DataFrame(rows)), (args.rules_csv, table)):
         if path:

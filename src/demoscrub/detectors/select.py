@@ -237,11 +237,13 @@ def choose_gated(
     removed: dict[tuple, int],
     clusters: np.ndarray | None = None,
     level: float = 0.05,
+    bound: float | None = None,
 ) -> tuple:
     """:func:`choose` among the removals whose gain over removing nothing (the key ``()``)
-    exceeds :func:`significance_bound` standard errors; removing nothing when none does."""
+    exceeds ``bound`` standard errors (default :func:`significance_bound` at ``level``);
+    removing nothing when none does."""
     none = losses[()]
-    bound = significance_bound(len(losses) - 1, level)
+    bound = significance_bound(len(losses) - 1, level) if bound is None else bound
     earned = {}
     for key, values in losses.items():
         gain = none - values
