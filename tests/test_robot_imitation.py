@@ -423,6 +423,11 @@ def test_sigterm_and_sighup_rest_the_robot_and_exit_128_plus_the_signal(served, 
             except OSError:
                 time.sleep(0.02)
         assert camera is not None and motion.robotIsWakeUp() and run.poll() is None
+        # Our open returned as the run's open of the frame did; let the run get into its read.
+        # A signal between its open and its read is only seen at the next frame: CPython looks
+        # for signals around a blocking read only when the read is interrupted (2 of 10 runs
+        # without this pause hung, every other thread of the run blocking the signal).
+        time.sleep(0.5)
         signalled = time.monotonic()
         run.send_signal(signum)
         while motion.robotIsWakeUp() and time.monotonic() < signalled + 30.0:

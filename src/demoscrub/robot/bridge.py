@@ -8,6 +8,8 @@ everything is converted to plain Python floats and strings here, at the boundary
 from __future__ import annotations
 
 import abc
+import contextlib
+import signal
 import socket
 import threading
 import time
@@ -41,10 +43,31 @@ class RobotConnectionError(DemoscrubError):
     """The robot could not be reached, or stopped answering during a run."""
 
 
+#: The signals that stop a run (Ctrl-C, a supervisor's SIGTERM, a closed terminal's SIGHUP).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def signals_for_the_main_thread():
+    """Threads started inside (libqi's) never take :data:`STOP_SIGNALS`: they inherit this
+    thread's mask with the signals blocked. Otherwise the kernel may hand SIGTERM to a libqi
+    thread, and a main thread blocked in a read (a camera's next frame) never wakes to stop: a
+    test saw that in 2 of 8 runs. A signal arriving meanwhile waits until the block ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+
 def require_qi() -> ModuleType:
     """Import the ``qi`` package, or say which extra installs it."""
     try:
-        import qi
+        with signals_for_the_main_thread():
+            import qi
     except ImportError as err:
         raise DemoscrubError(
             "talking to a Nao needs the qi package: pip install 'demoscrub[nao]'"
@@ -166,12 +189,15 @@ class NaoBridge(Robot):
         qi = require_qi()
         round_trip = self._reach()
         handshake = min(self.timeout, HANDSHAKE_SECONDS + HANDSHAKE_ROUND_TRIPS * round_trip)
-        session = qi.Session()
+        with signals_for_the_main_thread():
+            session = qi.Session()
         try:
-            _wait(session.connect(self.url, _async=True), handshake, self._not_naoqi)
-            self._motion = _wait(
-                session.service("ALMotion", _async=True), self.timeout, self._unreachable
-            )
+            with signals_for_the_main_thread():
+                connecting = session.connect(self.url, _async=True)
+            _wait(connecting, handshake, self._not_naoqi)
+            with signals_for_the_main_thread():
+                finding = session.service("ALMotion", _async=True)
+            self._motion = _wait(finding, self.timeout, self._unreachable)
         except BaseException:
             close_within(session, CLOSE_SECONDS)
             raise
@@ -217,7 +243,8 @@ class NaoBridge(Robot):
             raise RobotConnectionError(f"not connected to {self.url}: call connect() first")
         timeout = self.motion_timeout if blocking else self.timeout
         try:
-            future = getattr(self._motion, method)(*args, _async=True)
+            with signals_for_the_main_thread():  # libqi may start a thread for the call
+                future = getattr(self._motion, method)(*args, _async=True)
             return future.value(self._ms(timeout))
         except RuntimeError as err:
             message = _first_line(err)

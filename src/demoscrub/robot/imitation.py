@@ -21,7 +21,7 @@ import numpy as np
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.keypoints import STATE_NAMES, Keypoints, MissingJointsError, to_state
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
-from demoscrub.robot.bridge import Robot, RobotConnectionError
+from demoscrub.robot.bridge import STOP_SIGNALS, Robot, RobotConnectionError
 from demoscrub.robot.safety import SafetyDecision, check_max_delta, check_speed, hold, make_safe
 
 #: States [N, 12] in STATE_NAMES order -> joint angles [N, 8] in JOINT_NAMES order.
@@ -32,7 +32,6 @@ SETTLE_TOLERANCE = 0.02
 #: Seconds between checks of the measured pose while settling.
 SETTLE_PERIOD = 0.02
 #: Signals that stop a run; while the robot rests they wait until it has.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass(frozen=True)

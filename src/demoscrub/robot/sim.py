@@ -22,7 +22,7 @@ import numpy as np
 
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, VELOCITY_LIMITS, clip_to
-from demoscrub.robot.bridge import Robot, require_qi
+from demoscrub.robot.bridge import Robot, require_qi, signals_for_the_main_thread
 
 
 def _mirror(left: Sequence[float]) -> np.ndarray:
@@ -293,9 +293,11 @@ def serve(port: int = 9559, host: str = "127.0.0.1", motion: SimulatedMotion | N
         The endpoint clients connect to, e.g. ``tcp://127.0.0.1:9559``.
     """
     qi = require_qi()
-    session = qi.Session()
+    with signals_for_the_main_thread():
+        session = qi.Session()
     try:
-        session.listenStandalone(f"tcp://{host}:{port}")
+        with signals_for_the_main_thread():
+            session.listenStandalone(f"tcp://{host}:{port}")
     except RuntimeError as err:
         session.close()
         # libqi's message ends with the socket error, followed by a source location in brackets.
