@@ -29,8 +29,8 @@ HANDSHAKE_SECONDS = 1.5
 HANDSHAKE_ROUND_TRIPS = 4
 
 #: The longest :meth:`NaoBridge.close` waits for libqi to close a session. Closing joins libqi's
-#: threads; on a loaded machine that was seen to take over 20 s (and once never to return), and
-#: nothing waits on the session after a run, so it is left to finish on its own.
+#: threads; on a loaded machine sim-nao's close was seen to take over 20 s, and nothing waits on
+#: the session after a run, so it is left to finish on its own.
 CLOSE_SECONDS = 5.0
 
 # Messages libqi gives when the peer or its service went away, as opposed to a refused command.
@@ -50,9 +50,9 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 @contextlib.contextmanager
 def signals_for_the_main_thread():
     """Threads started inside (libqi's) never take :data:`STOP_SIGNALS`: they inherit this
-    thread's mask with the signals blocked. Otherwise the kernel may hand SIGTERM to a libqi
-    thread, and a main thread blocked in a read (a camera's next frame) never wakes to stop: a
-    test saw that in 2 of 8 runs. A signal arriving meanwhile waits until the block ends."""
+    thread's mask with the signals blocked, so the kernel can hand a stop only to the main thread,
+    whose blocking read (a camera's next frame) it then interrupts. Without the block libqi's
+    threads took the signals too. A signal arriving meanwhile waits until the block ends."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
