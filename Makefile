@@ -24,7 +24,7 @@ CHROMIUM := command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -
 $(STAMP): $(BIN)/python pyproject.toml
 	@$(CHROMIUM)
 	$(BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
-	$(BIN)/pip install --quiet -e '.[dev,nao,pose,mocap,review,rerun]'
+	$(BIN)/pip install --quiet -e '.[dev,nao,pose,mocap,review,rerun,fast]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -54,8 +54,8 @@ $(MIN_STAMP): pyproject.toml .ci/min_requirements.py
 	$(MIN_BIN)/pip install --quiet --upgrade pip
 	$(MIN_BIN)/pip install --quiet torch==2.13.0 $(TORCH_FROM)
 	$(MIN_BIN)/python .ci/min_requirements.py --extra dev --extra nao --extra pose --extra mocap \
-		--extra review --extra rerun > $(MIN_VENV)/constraints.txt
-	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose,mocap,review,rerun]'
+		--extra review --extra rerun --extra fast > $(MIN_VENV)/constraints.txt
+	$(MIN_BIN)/pip install --quiet -c $(MIN_VENV)/constraints.txt -e '.[dev,nao,pose,mocap,review,rerun,fast]'
 	$(MIN_BIN)/pip check
 	touch $(MIN_STAMP)
 

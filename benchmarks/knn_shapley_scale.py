@@ -11,7 +11,12 @@ Peak memory is what tracemalloc saw numpy allocate during the call (the inputs e
 the 8 N M bytes that one N x M float64 array would take; CPU seconds are the process's, over all
 threads (on a shared machine less sensitive to the load than the wall-clock seconds).
 
+Both paths to the values are timed side by side at every size, on the same data: numba's two loops
+per reference demonstration (`compiled`, the `fast` extra; compiled once before the timings, the
+compile's seconds printed) and the vectorised numpy recursion, with the ratio of their seconds.
+
     .venv/bin/python benchmarks/knn_shapley_scale.py [--sizes 10000x300 100000x3000] [--workers 1]
+        [--paths compiled vectorised]
 """
 
 from __future__ import annotations
@@ -25,10 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from demoscrub.valuation import knn_shapley_values
+from demoscrub.valuation import knn_passes, knn_shapley_values
 from demoscrub.valuation.knn_shapley import shapley_of_sorted, state_scale
 
 SIZES = ("10000x300", "30000x1000", "100000x300", "100000x3000")
+PATHS = {"compiled": True, "vectorised": False}
 N_STATES, N_ACTIONS, K = 12, 8, 5
 
 
@@ -76,34 +82,37 @@ def other_way(train_states, train_actions, reference_states, reference_actions, 
     return total / len(reference_z)
 
 
-def checks() -> None:
+def checks(paths: list[str]) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_knn_shapley import brute_force_shapley  # noqa: PLC0415  (the tests' oracle)
 
-    worst = 0.0
-    for k in (1, 3, 8):
-        sets = generated(8, 4, seed=k)
-        exact = brute_force_shapley(*sets, k)
-        worst = max(worst, np.abs(knn_shapley_values(*sets, k=k) - exact).max())
-    print(f"N = 8, M = 4, k 1/3/8: max |closed form - brute force| = {worst:.1e}")
-    assert worst < 1e-10
-    sets = generated(3000, 40, seed=1, copies=True)
-    for k in (1, K, 50):
-        fast = knn_shapley_values(*sets, k=k, batch_size=7)
-        slow = other_way(*sets, k)
-        gap = np.abs(fast - slow).max() / np.abs(slow).max()
-        print(
-            f"N = 3000 (300 copied states), M = 40, k = {k}: max |difference| / max |value| = "
-            f"{gap:.1e}"
-        )
-        assert gap < 1e-10
+    for path in paths:
+        compiled = PATHS[path]
+        worst = 0.0
+        for k in (1, 3, 8):
+            sets = generated(8, 4, seed=k)
+            exact = brute_force_shapley(*sets, k)
+            closed = knn_shapley_values(*sets, k=k, compiled=compiled)
+            worst = max(worst, np.abs(closed - exact).max())
+        print(f"{path}: N = 8, M = 4, k 1/3/8: max |closed form - brute force| = {worst:.1e}")
+        assert worst < 1e-10
+        sets = generated(3000, 40, seed=1, copies=True)
+        for k in (1, K, 50):
+            fast = knn_shapley_values(*sets, k=k, batch_size=7, compiled=compiled)
+            slow = other_way(*sets, k)
+            gap = np.abs(fast - slow).max() / np.abs(slow).max()
+            print(
+                f"{path}: N = 3000 (300 copied states), M = 40, k = {k}: max |difference| / "
+                f"max |value| = {gap:.1e}"
+            )
+            assert gap < 1e-10
 
 
-def measure(n: int, m: int, workers: int | None) -> dict:
-    sets = generated(n, m, seed=0)
+def measure(sets, workers: int | None, compiled: bool) -> dict:
+    n = len(sets[0])
     tracemalloc.start()
     start, cpu = time.perf_counter(), time.process_time()
-    values = knn_shapley_values(*sets, k=K, workers=workers)
+    values = knn_shapley_values(*sets, k=K, workers=workers, compiled=compiled)
     seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
@@ -116,21 +125,36 @@ def main() -> None:
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), help="N x M, e.g. 10000x300")
     parser.add_argument("--workers", type=int, help="threads (default: the library's)")
     parser.add_argument("--no-checks", action="store_true")
+    parser.add_argument("--paths", nargs="+", choices=list(PATHS), default=list(PATHS))
     args = parser.parse_args()
     print(f"{os.cpu_count()} CPUs, k = {K}, workers {args.workers or 'default'}; {load()}")
+    if "compiled" in args.paths:
+        if knn_passes.compiled() is None:
+            sys.exit("the compiled path needs numba: pip install 'demoscrub[fast]'")
+        start = time.perf_counter()
+        knn_shapley_values(*generated(20, 2, seed=0), k=K, compiled=True)
+        print(f"numba compile (or load from its cache): {time.perf_counter() - start:.1f} s")
     if not args.no_checks:
-        checks()
-    print("| N | M | seconds | CPU seconds | ns per pair | peak MB | N x M float64, MB | load |")
-    print("|---|---|---|---|---|---|---|---|")
+        checks(args.paths)
+    print(
+        "| N | M | path | seconds | CPU seconds | ns per pair | peak MB | N x M float64, MB | "
+        "load | seconds / compiled's |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
         n, m = (int(part) for part in size.lower().split("x"))
-        got = measure(n, m, args.workers)
-        print(
-            f"| {n:,} | {m:,} | {got['seconds']:.1f} | {got['cpu']:.1f} | "
-            f"{got['seconds'] / (n * m) * 1e9:.0f} | "
-            f"{got['peak'] / 1e6:.0f} | {8 * n * m / 1e6:,.0f} | {got['load']:.2f} |",
-            flush=True,
-        )
+        sets = generated(n, m, seed=0)
+        first = None
+        for path in args.paths:
+            got = measure(sets, args.workers, PATHS[path])
+            first = first or got["seconds"]
+            print(
+                f"| {n:,} | {m:,} | {path} | {got['seconds']:.1f} | {got['cpu']:.1f} | "
+                f"{got['seconds'] / (n * m) * 1e9:.0f} | "
+                f"{got['peak'] / 1e6:.0f} | {8 * n * m / 1e6:,.0f} | {got['load']:.2f} | "
+                f"{got['seconds'] / first:.2f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -23,8 +23,23 @@ from demoscrub.data.io import write_demoset
 from demoscrub.detectors.registry import detect
 from demoscrub.errors import DemoscrubError
 from demoscrub.pipeline import fit_policy
-from demoscrub.valuation import knn_shapley_values
+from demoscrub.valuation import knn_passes, knn_shapley_values
 from demoscrub.valuation.knn_shapley import neighbour_order
+
+#: Both ways to the values: numba's two loops per reference demonstration and the vectorised one.
+PATHS = pytest.mark.parametrize(
+    "compiled",
+    [
+        pytest.param(
+            True,
+            id="compiled",
+            marks=pytest.mark.skipif(
+                knn_passes.compiled() is None, reason="numba (the fast extra) is not installed"
+            ),
+        ),
+        pytest.param(False, id="vectorised"),
+    ],
+)
 
 
 def utility(members, distance, actions, y, k, constant):
@@ -68,19 +83,23 @@ def tied_set(n, d, seed):
     return states, actions, rng.normal(size=(3, 2)), rng.normal(size=(3, d))
 
 
+@PATHS
 @pytest.mark.parametrize("d", [1, 3])
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 8])
 @pytest.mark.parametrize("k_of_n", ["1", "2", "3", "n", "n+2"])
-def test_the_closed_form_is_the_shapley_value_of_the_definition(n, d, k_of_n):
+def test_the_closed_form_is_the_shapley_value_of_the_definition(n, d, k_of_n, compiled):
     k = {"n": n, "n+2": n + 2}.get(k_of_n) or int(k_of_n)
     states, actions, ref_states, ref_actions = tied_set(n, d, seed=10 * n + d)
     # batch_size 2: the 3 reference demonstrations in two chunks.
-    closed = knn_shapley_values(states, actions, ref_states, ref_actions, k=k, batch_size=2)
+    closed = knn_shapley_values(
+        states, actions, ref_states, ref_actions, k=k, batch_size=2, compiled=compiled
+    )
     exact = brute_force_shapley(states, actions, ref_states, ref_actions, k)
     np.testing.assert_allclose(closed, exact, rtol=0, atol=1e-10)
 
 
-def test_ties_at_equal_distance_go_to_the_lower_row():
+@PATHS
+def test_ties_at_equal_distance_go_to_the_lower_row(compiled):
     """States -1 and +1 lie at the same distance from 0; the order of the rows decides which one
     the 1-NN policy takes, and the closed form follows the same rule."""
     states = np.array([[-1.0], [1.0], [2.0], [-2.0]])
@@ -88,7 +107,9 @@ def test_ties_at_equal_distance_go_to_the_lower_row():
     ref_states, ref_actions = np.array([[0.0]]), np.array([[0.5]])
     by_row = []
     for rows in ([0, 1, 2, 3], [1, 0, 2, 3]):
-        closed = knn_shapley_values(states[rows], actions[rows], ref_states, ref_actions, k=1)
+        closed = knn_shapley_values(
+            states[rows], actions[rows], ref_states, ref_actions, k=1, compiled=compiled
+        )
         exact = brute_force_shapley(states[rows], actions[rows], ref_states, ref_actions, 1)
         np.testing.assert_allclose(closed, exact, rtol=0, atol=1e-12)
         by_row.append(closed[np.argsort(rows)])
@@ -106,15 +127,16 @@ def test_neighbours_are_ranked_by_distance_then_row_however_many_tie():
         np.testing.assert_array_equal(ranked, np.lexsort((np.arange(300), distance)))
 
 
+@PATHS
 @pytest.mark.parametrize("k", [1, 5, 40])
-def test_values_sum_to_the_full_set_utility_minus_the_empty_one(k):
+def test_values_sum_to_the_full_set_utility_minus_the_empty_one(k, compiled):
     """Efficiency, on a set too large to enumerate: the sum is how much better the k-NN policy
     predicts the reference actions than the mean training action does (mean over the set)."""
     rng = np.random.default_rng(k)
     units = np.array([1.0, 10.0, 0.1, 1.0])
     states, actions = rng.normal(size=(200, 4)) * units, rng.normal(size=(200, 3))
     ref_states, ref_actions = rng.normal(size=(50, 4)) * units, rng.normal(size=(50, 3))
-    values = knn_shapley_values(states, actions, ref_states, ref_actions, k=k)
+    values = knn_shapley_values(states, actions, ref_states, ref_actions, k=k, compiled=compiled)
     scale = states.std(axis=0)
     knn = KNeighborsRegressor(n_neighbors=k).fit(states / scale, actions)
     full = -np.mean((knn.predict(ref_states / scale) - ref_actions) ** 2, axis=1).mean()
@@ -144,14 +166,19 @@ def test_a_grossly_wrong_action_gets_the_most_negative_value():
     assert np.median(values) > 0
 
 
-def test_chunks_units_and_constant_columns_do_not_change_the_values():
+@PATHS
+def test_chunks_units_and_constant_columns_do_not_change_the_values(compiled):
     """Reference chunks only bound memory; standardised distances ignore each column's unit; a
     state column without spread is left as it is (no division by zero)."""
     rng = np.random.default_rng(5)
     states, actions = rng.normal(size=(80, 3)), rng.normal(size=(80, 2))
     ref_states, ref_actions = rng.normal(size=(30, 3)), rng.normal(size=(30, 2))
-    base = knn_shapley_values(states, actions, ref_states, ref_actions, k=4, batch_size=1)
-    chunked = knn_shapley_values(states, actions, ref_states, ref_actions, k=4, batch_size=7)
+    base = knn_shapley_values(
+        states, actions, ref_states, ref_actions, k=4, batch_size=1, compiled=compiled
+    )
+    chunked = knn_shapley_values(
+        states, actions, ref_states, ref_actions, k=4, batch_size=7, compiled=compiled
+    )
     np.testing.assert_allclose(chunked, base, rtol=0, atol=1e-14)
     units, constant = np.array([1000.0, 1.0, 0.001]), np.full((80, 1), 2.0)
     rescaled = knn_shapley_values(
@@ -160,8 +187,45 @@ def test_chunks_units_and_constant_columns_do_not_change_the_values():
         np.hstack([ref_states * units, constant[:30] + 1]),
         ref_actions,
         k=4,
+        compiled=compiled,
     )
     np.testing.assert_allclose(rescaled, base, rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(knn_passes.compiled() is None, reason="numba (the fast extra) is not installed")
+@pytest.mark.parametrize("k", [1, 5, 60])
+def test_the_compiled_loops_give_the_vectorised_values_on_a_large_tied_set(k):
+    """The two paths sum the same terms in different orders: on 2,000 demonstrations, a tenth of
+    them copies of another's state, they agree to rounding, on every thread count."""
+    rng = np.random.default_rng(k)
+    states, actions = rng.normal(size=(2000, 5)), rng.normal(size=(2000, 4))
+    copies = rng.choice(2000, size=200, replace=False)
+    states[copies] = states[rng.integers(0, 2000, size=200)]
+    ref_states, ref_actions = rng.normal(size=(37, 5)), rng.normal(size=(37, 4))
+    vectorised = knn_shapley_values(states, actions, ref_states, ref_actions, k=k, compiled=False)
+    scale = np.abs(vectorised).max()
+    for workers in (1, 3):
+        loops = knn_shapley_values(
+            states, actions, ref_states, ref_actions, k=k, compiled=True, workers=workers
+        )
+        np.testing.assert_allclose(loops, vectorised, rtol=0, atol=1e-12 * scale)
+
+
+def test_asking_for_the_compiled_loops_without_numba_names_the_extra(monkeypatch):
+    monkeypatch.setattr(knn_passes, "compiled", lambda: None)
+    with pytest.raises(ImportError, match=r"demoscrub\[fast\]"):
+        knn_shapley_values(
+            np.zeros((3, 1)),
+            np.zeros((3, 1)),
+            np.zeros((1, 1)),
+            np.zeros((1, 1)),
+            k=1,
+            compiled=True,
+        )
+    # Left to choose, it takes the vectorised recursion.
+    assert knn_shapley_values(
+        np.arange(3.0)[:, None], np.arange(3.0)[:, None], np.ones((1, 1)), np.ones((1, 1)), k=1
+    ).shape == (3,)
 
 
 def test_shapes_that_do_not_match_are_refused():
@@ -235,8 +299,17 @@ def test_neighbours_on_the_command_line_is_the_k_of_the_valued_policy(tmp_path):
 
     def influence(*extra):
         out = tmp_path / f"scores{len(extra)}{'-'.join(extra)}.csv"
-        args = ["influence", str(tmp_path / "train.csv"), str(tmp_path / "ref.csv"),
-                "--policy", "linear", "--out", str(out), "-q", *extra]
+        args = [
+            "influence",
+            str(tmp_path / "train.csv"),
+            str(tmp_path / "ref.csv"),
+            "--policy",
+            "linear",
+            "--out",
+            str(out),
+            "-q",
+            *extra,
+        ]
         return CliRunner().invoke(cli, args), out
 
     result, out = influence("--detector", "knn-shapley", "--neighbours", "1")

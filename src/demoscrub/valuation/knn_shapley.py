@@ -40,7 +40,9 @@ re-sorted by their full distance. The sums over coalitions telescope
 e_{q+1} for the weighted farther sums F, and E_q . (e_q - e_{q+1}) = g_q - g_{q+1} + e_q . e_{q+1}
 with g_q = E_q . e_q, so one prefix sum of the sorted actions and one of the weighted actions,
 four dot products along the order and one scalar suffix sum give every value, with y entering
-only through scalars. :func:`shapley_of_sorted` is the recursion term by term, for checking.
+only through scalars. With numba installed (the ``fast`` extra) the same sums run as two compiled
+loops per reference demonstration instead (:mod:`~demoscrub.valuation.knn_passes`), 2-4x faster.
+:func:`shapley_of_sorted` is the recursion term by term, for checking.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+
+from demoscrub.valuation import knn_passes
 
 #: Reference demonstrations whose distances are computed and sorted at once: memory is a few
 #: arrays of that many x N floats (the values are then computed one reference at a time).
@@ -278,6 +282,47 @@ def shapley_of_sorted(residuals: np.ndarray, k: int, empty: np.ndarray) -> np.nd
     return values
 
 
+def _batch_by_passes(
+    passes,
+    order: np.ndarray,
+    y_batch: np.ndarray,
+    actions: np.ndarray,
+    squares: np.ndarray,
+    w: _Weights,
+) -> np.ndarray:
+    """The sum of the values over reference demonstrations ``y_batch`` [B, d] with neighbours
+    ``order`` [B, N], by training row, through the compiled loops (``actions`` [N, d])."""
+    forward, backward = passes
+    n, d = actions.shape
+    sorted_actions, others = np.empty((n, d)), np.empty(d)
+    along, sorted_squares, g = np.empty(n), np.empty(n), np.empty(n)
+    total = np.zeros(n)
+    for y, rows in zip(y_batch, order, strict=True):
+        y = np.ascontiguousarray(y)
+        sum_squares = forward(
+            rows, y, actions, squares, sorted_actions, along, sorted_squares, g, others
+        )
+        yy = y @ y
+        last = sorted_actions[-1] - y
+        value_last = _farthest(
+            others, sum_squares, last, sorted_squares[-1] - 2 * along[-1] + yy, n, w.k, -yy / d
+        )
+        backward(
+            rows,
+            value_last,
+            sorted_actions,
+            along,
+            sorted_squares,
+            g,
+            w.swap,
+            w.member,
+            w.weight,
+            w.farther,
+            total,
+        )
+    return total
+
+
 def knn_shapley_values(
     train_states: np.ndarray,
     train_actions: np.ndarray,
@@ -287,13 +332,17 @@ def knn_shapley_values(
     k: int,
     batch_size: int = REFERENCE_BATCH,
     workers: int | None = None,
+    compiled: bool | None = None,
 ) -> np.ndarray:
     """[N] each training demonstration's exact Shapley value for the K-NN policy, averaged over
     the reference demonstrations (module docstring); positive helpful, negative harmful.
 
     Batches of ``batch_size`` reference demonstrations run on ``workers`` threads (default: the
     CPU count, at most :data:`MAX_WORKERS`); their sums are added in batch order, so the result
-    does not depend on ``workers``. Memory O((N + M) + workers x batch_size x N), never N x M."""
+    does not depend on ``workers``. Memory O((N + M) + workers x batch_size x N), never N x M.
+    ``compiled``: the values by numba's two loops per reference demonstration
+    (:mod:`~demoscrub.valuation.knn_passes`, the ``fast`` extra) or by the vectorised recursion;
+    None takes the loops where numba is installed. The two agree to rounding."""
     arrays = [
         np.asarray(a, dtype=np.float64)
         for a in (train_states, train_actions, reference_states, reference_actions)
@@ -316,21 +365,27 @@ def knn_shapley_values(
             "expected non-empty 2-D states and actions, rows matched within each set and columns "
             f"across the sets; got shapes {[a.shape for a in arrays]}"
         )
+    passes = knn_passes.compiled() if compiled is not False else None
+    if compiled and passes is None:
+        raise ImportError("compiled k-NN Shapley values need numba: pip install 'demoscrub[fast]'")
     n_train, n_reference = len(train_states), len(reference_states)
     scale = state_scale(train_states)
     distances = _Distances(train_states / scale)
     reference_z = reference_states / scale
     # Actions about the training mean: U(empty) is then -||y||^2 / d, and the sums stay small.
     constant = train_actions.mean(axis=0)
-    actions = np.ascontiguousarray((train_actions - constant).T)  # [d, N]
+    centred = train_actions - constant
     targets = reference_actions - constant
-    squares = np.einsum("dn,dn->n", actions, actions)
+    squares = np.einsum("nd,nd->n", centred, centred)
     weights = _Weights(n_train, k)
+    actions = None if passes is not None else np.ascontiguousarray(centred.T)  # [d, N]
 
     def batch(start: int) -> np.ndarray:
         """The sum of the values over one batch of reference demonstrations, by training row."""
         y_batch = targets[start : start + batch_size]
         order = _order(distances(reference_z[start : start + batch_size]))
+        if passes is not None:
+            return _batch_by_passes(passes, order, y_batch, centred, squares, weights)
         along_batch = y_batch @ actions  # [B, N] a . y, by training row
         sorted_actions = np.empty_like(actions)
         work = np.empty(actions.shape, dtype=np.complex128)
