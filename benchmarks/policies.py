@@ -130,7 +130,6 @@ def policy_table(
             )
             done = bar.done
             for row in cells:
-                row["policy"] = policy
                 row["errors"] = name
                 if row["auto"]:
                     row["detector"] = f"auto: {row['detector']}"

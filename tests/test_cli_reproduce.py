@@ -85,9 +85,9 @@ def test_unknown_policy_or_detector_is_a_user_error(tmp_path, option, value):
 
 #: The columns of demoscrub.experiments.error_kinds.error_kind_table for one kind alone.
 ERROR_KIND_COLUMNS = [
-    "regime", "errors", "share", "detector", "auto", "alpha", "auroc", "auroc_length_controlled",
-    "average_precision", "n_misleading", "n_removed", "precision", "recall", "pcr_before",
-    "pcr_after", "pcr_oracle", "gap_recovered", "seconds", "derive_seconds",
+    "regime", "errors", "share", "policy", "detector", "auto", "alpha", "auroc",
+    "auroc_length_controlled", "average_precision", "n_misleading", "n_removed", "precision",
+    "recall", "pcr_before", "pcr_after", "pcr_oracle", "gap_recovered", "seconds", "derive_seconds",
 ]
 
 
@@ -143,3 +143,40 @@ def test_errors_the_study_cannot_run_are_refused_in_one_line(tmp_path, errors, r
     assert result.stderr.startswith(f"demoscrub: error: {message}")
     assert result.stderr.count("\n") == 1
     assert not out.exists()
+
+
+def test_compare_policies_adds_the_policies_without_gradients_to_the_error_kind_study(tmp_path):
+    """Each policy is judged against its own oracle: its rows equal the study run for it alone."""
+    result = CliRunner().invoke(cli, ["reproduce", "--quick", "--regime", "iid", "--policy",
+                                      "linear", "--detector", "paper", "--errors", "glitch",
+                                      "--compare-policies", "--quiet", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(tmp_path / "error_kinds.csv")
+    pairs = list(dict.fromkeys(zip(table["policy"], table["detector"], strict=True)))
+    linear = [("linear", name) for name in table.query("policy == 'linear'")["detector"].unique()]
+    assert pairs == [*linear, ("knn", "knn-shapley"), ("forest", "cv-residual")]
+    sizes = table.groupby("policy").size().to_dict()
+    assert sizes == {"linear": 2 * len(STUDY_DETECTORS), "knn": 2, "forest": 2}
+    knn = table[table["policy"] == "knn"].reset_index(drop=True)
+    alone = error_kind_table(("iid",), ("glitch",), detectors=("knn-shapley",), small=True,
+                             seed=0, policy="knn")
+    timings = ["seconds", "derive_seconds"]
+    pd.testing.assert_frame_equal(knn.drop(columns=timings), alone.drop(columns=timings),
+                                  check_dtype=False)
+    markdown = (tmp_path / "report.md").read_text()
+    section = markdown[markdown.index("## Error kinds"):markdown.index("## Derivations")]
+    assert "| iid | glitch | 8% | knn | knn-shapley |" in section
+    assert "forest with cv-residual" in section
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["meta"]["compared_policies"] == ["forest", "knn"]
+    assert "--compare-policies" in saved["meta"]["command"]
+
+
+def test_compare_policies_without_error_kinds_is_refused_in_one_line(tmp_path):
+    result = CliRunner().invoke(cli, ["reproduce", "--quick", "--compare-policies", "--out",
+                                      str(tmp_path)])
+    assert result.exit_code == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--compare-policies" in lines[0] and "--errors" in lines[0]
+    assert "Traceback" not in result.output
+    assert not tmp_path.joinpath("report.md").exists()

@@ -180,7 +180,8 @@ def error_kind_study() -> pd.DataFrame:
             for share in (0.08, 0.32):
                 for name, auto, auroc in (("paper", False, 0.7), ("cv-residual", True, 0.99)):
                     row = {"regime": regime, "errors": errors, "share": share,
-                           "detector": name, "auto": auto, "alpha": 0.1, "auroc": auroc,
+                           "policy": "nao-imitation", "detector": name, "auto": auto,
+                           "alpha": 0.1, "auroc": auroc,
                            "auroc_length_controlled": auroc - 0.1, "average_precision": auroc,
                            "n_misleading": 58, "n_removed": 60, "precision": 0.9,
                            "recall": 0.93, "pcr_before": 20.0, "pcr_after": 40.0,

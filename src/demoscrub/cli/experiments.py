@@ -93,11 +93,15 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
               f"comma-separated ({', '.join(ERROR_KINDS)}): each alone and, with several, all "
               "mixed, on the small sets: a table, a figure and error_kinds.csv in the report "
               "(lag: not in iid; see docs/benchmark.md).")
+@click.option("--compare-policies", is_flag=True,
+              help="In the error-kind study, also the policies without gradients with their "
+              "detectors (knn with knn-shapley, forest with cv-residual), each judged against "
+              "its own oracle. Needs --errors.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print the headline as JSON instead of a table.")
 def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, detector: str,
-              errors: str | None, quiet: bool, as_json: bool) -> None:
+              errors: str | None, compare_policies: bool, quiet: bool, as_json: bool) -> None:
     """Run the paper's experiments (Table III-IV, Fig. 3-8, baselines, detection quality,
     influence fidelity, alpha selection) on the generated benchmark and write a report.
 
@@ -119,9 +123,14 @@ def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, d
     command = shlex.join(["demoscrub", "reproduce", "--out", str(out_dir), "--seed", str(seed),
                           "--regime", regime, "--policy", policy, "--detector", detector]
                          + (["--quick"] if quick else [])
-                         + ([] if kinds is None else ["--errors", ",".join(kinds)]))
+                         + ([] if kinds is None else ["--errors", ",".join(kinds)])
+                         + (["--compare-policies"] if compare_policies else []))
+    if compare_policies and kinds is None:
+        raise DemoscrubError("--compare-policies: it adds to the error-kind study; give --errors "
+                             "KIND,... too")
     results = run(out_dir, regimes=regimes, quick=quick, seed=seed, policy=policy,
-                  detector=detector, error_kinds=kinds, quiet=quiet, command=command)
+                  detector=detector, error_kinds=kinds, compare_policies=compare_policies,
+                  quiet=quiet, command=command)
     also = "report.md, results.json" + ("" if kinds is None else ", error_kinds.csv")
     click.echo(f"report: {out_dir / 'report.html'} (and {also})", err=True)
     if as_json:

@@ -7,13 +7,15 @@ policy again on what is kept, and compare its test PCR with the policy derived o
 and with the oracle's (derived without exactly the misleading demonstrations). Also: AUROC and
 average precision of the scores, the precision and recall of the removal, the share of the PCR gap
 recovered, AUROC within strata of equal episode length (curation metrics can mostly detect episode
-length), and the recall of each kind in a mixture.
+length), and the recall of each kind in a mixture. Beside the study's policy, other policies can be
+compared on the same sets, each with its own detectors (:data:`WITHOUT_GRADIENTS`: the seed paper's
+future work), each re-derived and judged against its own oracle.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -26,6 +28,12 @@ from demoscrub.metrics import detection_quality, gap_recovered, pcr
 from demoscrub.policies.fit import fit_policy
 from demoscrub.progress import progress_bar
 
+#: Policies without gradients and the detectors compared on them: the exact Shapley value of the
+#: k-NN policy, and the forest's cross-validated residual.
+WITHOUT_GRADIENTS: dict[str, tuple[str, ...]] = {
+    "knn": ("knn-shapley",),
+    "forest": ("cv-residual",),
+}
 #: The paper's threshold, for detectors that choose none.
 PAPER_ALPHA = 0.10
 STUDY_DETECTORS = ("paper", "cv-residual", "auto")
@@ -90,6 +98,7 @@ def study_rows(
                 "regime": regime,
                 "errors": "+".join(errors) if len(errors) < len(ERROR_KINDS) else "all",
                 "share": share,
+                "policy": policy,
                 "detector": scores.diagnostics.get("chosen", name) if name == "auto" else name,
                 "auto": name == "auto",
                 "alpha": alpha,
@@ -127,10 +136,13 @@ def error_kind_table(
     small: bool = True,
     seed: int = 0,
     policy: str = "nao-imitation",
+    compared: Mapping[str, Sequence[str]] | None = None,
     quiet: bool = True,
 ) -> pd.DataFrame:
-    """The study's table (module docstring): one row per regime, mixture, share and detector.
-    Each kind is run alone, and with ``mixed`` all of a regime's kinds together."""
+    """The study's table (module docstring): one row per regime, mixture, share, policy and
+    detector. Each kind is run alone, and with ``mixed`` all of a regime's kinds together;
+    ``compared`` adds other policies, each with its detectors, on the same sets."""
+    blocks = [(policy, tuple(detectors)), *((p, tuple(d)) for p, d in (compared or {}).items())]
     jobs = []
     for regime in regimes:
         available = [k for k in kinds if not (regime == "iid" and k == "lag")]
@@ -138,10 +150,12 @@ def error_kind_table(
         if mixed and len(available) > 1:
             jobs.append((regime, check_errors(tuple(available), regime)))
     rows = []
-    with progress_bar("error-kind study", len(jobs) * len(shares) * len(detectors), quiet) as bar:
+    cells = len(jobs) * len(shares) * sum(len(names) for _, names in blocks)
+    with progress_bar("error-kind study", cells, quiet) as bar:
         for regime, errors in jobs:
-            bar.update(info=f"{regime} {'+'.join(errors)}")
-            rows += study_rows(
-                regime, errors, shares, detectors, small=small, seed=seed, policy=policy, bar=bar
-            )
+            for name, names in blocks:
+                bar.update(info=f"{regime} {'+'.join(errors)} {name}")
+                rows += study_rows(
+                    regime, errors, shares, names, small=small, seed=seed, policy=name, bar=bar
+                )
     return pd.DataFrame(rows)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -51,6 +51,7 @@ class _Plan:
     detector: str
     render: Render | None
     error_kinds: tuple[str, ...]
+    compared: tuple[tuple[str, tuple[str, ...]], ...]
 
 
 def regime_error_kinds(kinds: Sequence[str], regime: str) -> tuple[str, ...]:
@@ -91,6 +92,7 @@ def run_regimes(
     render: Render | None = None,
     detector_study: bool = False,
     error_kinds: Sequence[str] = (),
+    compared: Mapping[str, Sequence[str]] | None = None,
     quiet: bool = False,
     workers: int | None = None,
 ) -> Runs:
@@ -98,9 +100,11 @@ def run_regimes(
     ``render`` (results -> PNG bytes by name) in the same process, with ``detector_study`` the
     detectors table of each regime, and with ``error_kinds`` (refused by
     :func:`check_error_kinds` when the study cannot run them) the error-kind table of each
-    regime; in parallel processes when there are cores for them."""
+    regime, with ``compared`` other policies and their detectors in it; in parallel processes
+    when there are cores for them."""
     error_kinds = check_error_kinds(error_kinds, regimes) if error_kinds else ()
-    plan = _Plan(settings, seed, policy, detector, render, error_kinds)
+    others = tuple((name, tuple(names)) for name, names in (compared or {}).items())
+    plan = _Plan(settings, seed, policy, detector, render, error_kinds, others)
     jobs = [("regime", regime) for regime in regimes]
     if detector_study:
         jobs += [("detectors", regime) for regime in regimes]
@@ -140,7 +144,7 @@ def _job(job, plan: _Plan, progress):
         return _run(regime, plan, progress)
     if kind == "detectors":
         return _detector_rows(regime, plan.seed, plan.policy, progress)
-    return _error_kind_rows(regime, plan.error_kinds, plan.seed, plan.policy, progress)
+    return _error_kind_rows(regime, plan, progress)
 
 
 def _detector_rows(regime: str, seed: int, policy: str, progress) -> pd.DataFrame:
@@ -155,15 +159,16 @@ def _detector_rows(regime: str, seed: int, policy: str, progress) -> pd.DataFram
     return table
 
 
-def _error_kind_rows(regime: str, kinds: tuple[str, ...], seed: int, policy: str,
-                     progress) -> pd.DataFrame:
+def _error_kind_rows(regime: str, plan: _Plan, progress) -> pd.DataFrame:
     """The error-kind table for one regime (each kind alone, and all mixed), on the small sets
     for the reason of :func:`_detector_rows`."""
     from demoscrub.experiments.error_kinds import error_kind_table
 
     with progress(f"{regime}: error-kind study (small sets)", 1) as bar:
-        table = error_kind_table(regimes=(regime,), kinds=regime_error_kinds(kinds, regime),
-                                 small=True, seed=seed, policy=policy)
+        table = error_kind_table(regimes=(regime,),
+                                 kinds=regime_error_kinds(plan.error_kinds, regime), small=True,
+                                 seed=plan.seed, policy=plan.policy,
+                                 compared=dict(plan.compared))
         bar.advance()
     return table
 

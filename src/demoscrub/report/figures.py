@@ -304,8 +304,12 @@ def detectors_figure(table: pd.DataFrame) -> Figure:
 def error_kinds_figure(table: pd.DataFrame) -> Figure:
     """The error-kind study, one row of panels per regime: each detector's AUROC, and the share
     of the test-PCR gap to the oracle its removal recovered, per error kind (or mixture) and
-    misleading share. ``auto`` is one series whichever candidate it chose."""
-    table = table.assign(series=np.where(table["auto"], "auto", table["detector"]))
+    misleading share. ``auto`` is one series whichever candidate it chose; with several
+    policies each series is named by its policy too."""
+    series = np.where(table["auto"], "auto", table["detector"])
+    if table["policy"].nunique() > 1:
+        series = table["policy"] + ": " + series
+    table = table.assign(series=series)
     regimes = list(dict.fromkeys(table["regime"]))
     detectors = list(dict.fromkeys(table["series"]))
     colours = dict(zip(detectors, ("tab:olive", "tab:orange", "tab:purple", "tab:blue",

@@ -326,7 +326,7 @@ def formatted_study(frame: pd.DataFrame) -> pd.DataFrame:
 
 #: The error-kind table's columns on the page, before the recall of each kind in a mixture.
 ERROR_KIND_COLUMNS = (
-    "regime", "errors", "share", "detector", "alpha", "auroc", "auroc_length_controlled",
+    "regime", "errors", "share", "policy", "detector", "alpha", "auroc", "auroc_length_controlled",
     "average_precision", "n_misleading", "n_removed", "precision", "recall", "pcr_before",
     "pcr_after", "pcr_oracle", "gap_recovered",
 )
@@ -633,8 +633,9 @@ def error_kind_section(table: pd.DataFrame) -> list[Block]:
     """The error-kind study: what was run, the table (also in ``error_kinds.csv``), the figure."""
     shares = ", ".join(percent(share) for share in dict.fromkeys(table["share"]))
     detectors = ", ".join(dict.fromkeys(
-        "auto" if auto else name
-        for name, auto in zip(table["detector"], table["auto"], strict=True)))
+        f"{policy} with {'auto' if auto else name}"
+        for policy, name, auto in zip(table["policy"], table["detector"], table["auto"],
+                                      strict=True)))
     return [
         Heading("Error kinds"),
         Paragraph(
@@ -642,10 +643,10 @@ def error_kind_section(table: pd.DataFrame) -> list[Block]:
             "(demoscrub.experiments.error_kinds.error_kind_table; docs/benchmark.md describes "
             "the kinds), on the small sets (720 training demonstrations) because its trainings "
             f"are full derivations. Each kind alone and, with several, all of a regime's kinds "
-            f"mixed, at {shares} misleading, scored by {detectors}. Algorithm 1 removes at the "
-            f"alpha auto chose (the others: {PAPER_ALPHA:.2f}) and the policy is derived again "
-            "on what is kept; the oracle's policy is derived without exactly the misleading "
-            "demonstrations."
+            f"mixed, at {shares} misleading: {detectors}. Algorithm 1 removes at the "
+            f"alpha auto chose (the others: {PAPER_ALPHA:.2f}) and the same kind of policy is "
+            "derived again on what is kept; its oracle is that policy derived without exactly "
+            "the misleading demonstrations."
         ),
         Table(error_kind_rows(table), "AUROC and average precision of each detector's scores "
               "for the misleading demonstrations; auroc_length_controlled: the AUROC within "
