@@ -1,7 +1,7 @@
 """Where `demoscrub clean` spends its time, stage by stage, and what makes the derivation faster.
 
     .venv/bin/python benchmarks/clean_stages.py [--threads 1] [--repeat 2] [--recipes NAME,...]
-        [--scores cv-residual,auto] [--parts stages,command,recipes,polish,threads]
+        [--scores cv-residual,auto] [--parts stages,command,recipes,polish,threads,refits,workers]
 
 The set: the generated key-joint benchmark (``sessions`` regime, glitches, 8 % misleading). Its
 7,200 training demonstrations of seed 0, then the first 2,800 of seed 1 (350 whole episodes of 8
@@ -27,6 +27,9 @@ as CSV, as a user would give them.
    float32, over batches of 8192 rows or one batch.
 5. L-BFGS alone at 1 and at 2 torch threads.
 6. One of ``auto``'s re-fits in float64 and in float32 (what the re-fits run in now).
+7. ``auto`` with its re-fits (the folds' and the proposals') one at a time and as many at once as
+   :func:`demoscrub.fits.default_workers` runs by default, on the same theta_hat; the scores
+   must be equal.
 
 One machine's load changes during a run: the load average is printed beside every figure, and
 only ratios measured in one run mean anything.
@@ -63,6 +66,7 @@ from demoscrub.detectors import crossval, select
 from demoscrub.detectors.paper import compute_influence
 from demoscrub.detectors.registry import detect, get_detector
 from demoscrub.experiments.generator import generate_benchmark
+from demoscrub.fits import default_workers
 from demoscrub.influence.functional import FlatPolicy
 from demoscrub.policies import derivation, fit
 from demoscrub.policies.derivation import as_tensor, derive_policy
@@ -165,12 +169,12 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
         "detect": (pipeline, "detect"),
         "detect/cv": (select, "held_out_losses"),
         "detect/cv/refit": (crossval, "refit_rounds"),
-        "detect/cv/folds": (crossval, "trimmed_refit"),
+        "detect/cv/folds": (crossval, "fit_all"),
         "detect/candidates": (select, "candidate_scores"),
         "detect/residual": (select, "residual_scores"),
         "detect/pooled": (select, "episode_scores"),
         "detect/kinematic": (select, "kinematic_scores"),
-        "detect/proposals": (select, "_validation_losses"),
+        "detect/proposals": (select, "fit_all"),
         "algorithm1": (pipeline, "handle_scores"),
     }):
         outcome = pipeline.clean(data, reference, policy, seed=seed, group_by="default")
@@ -198,13 +202,14 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
          f"its own total {d['seconds']['total']:.1f} s"),
         ("  trimmed re-fit", s["detect/cv/refit"],
          f"{refit['refit_iterations']} L-BFGS iterations"),
-        ("  fold fits", s["detect/cv/folds"], f"{clock.calls['detect/cv/folds']} fits"),
+        ("  fold fits", s["detect/cv/folds"],
+         f"{crossval.DEFAULT_FOLDS} fits, {default_workers(crossval.DEFAULT_FOLDS)} at once"),
         ("  kinematic scores", s["detect/kinematic"], "policy-free"),
         ("  residual and pooled scores", s["detect/residual"] + s["detect/pooled"], ""),
         ("  candidates' rest", s["detect/candidates"] - s["detect/cv"] - s["detect/kinematic"]
          - s["detect/residual"] - s["detect/pooled"], "tolerances, minima"),
         ("  proposals' re-fits", s["detect/proposals"],
-         f"{clock.calls['detect/proposals']} re-fits"),
+         f"{d['refits']} re-fits, {default_workers(d['refits'])} at once"),
         ("  split, choice", s["detect"] - s["detect/candidates"] - s["detect/proposals"], ""),
         ("Algorithm 1 (handle_scores)", s["algorithm1"],
          f"removed {int((~outcome.kept_rows).sum())} rows"),
@@ -534,6 +539,28 @@ def run_refits(train: DemoSet, repeat: int, seed: int) -> None:
           f"{losses[str(torch.float64)]:.6g}", flush=True)
 
 
+def run_workers(train: DemoSet, reference: DemoSet, seed: int) -> None:
+    """Part 7: the default detector with its re-fits one at a time and with the default number
+    at once (:func:`demoscrub.fits.default_workers`), side by side on the same theta_hat; the
+    scores must be equal."""
+    policy, _ = fit.fit_policy(train, POLICY, seed=seed, **fit.derivation_for(False))
+    many = default_workers(64)
+    times, scores = {}, {}
+    print(f"\nauto with its re-fits 1 and {many} at once:", flush=True)
+    for workers in (1, many):
+        before = load()
+        start = time.perf_counter()
+        result = detect("auto", policy, train, reference, seed=seed, workers=workers)
+        times[workers] = time.perf_counter() - start
+        scores[workers] = result.score
+        print(f"  {workers} at once: {times[workers]:.1f} s ({result.diagnostics['refits']} "
+              f"proposals' re-fits, chose {result.diagnostics['chosen']}), load {before}",
+              flush=True)
+    assert np.array_equal(scores[1], scores[many]), "the scores depend on the workers"
+    print(f"{many} at once take {times[many] / times[1]:.2f}x the time of 1 at once; the scores "
+          "are equal", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
@@ -544,8 +571,10 @@ def main() -> None:
     parser.add_argument("--recipes", default=",".join(RECIPES),
                         help="comma-separated, the first the others are compared with; of "
                         f"{', '.join(RECIPES)}")
-    parser.add_argument("--parts", default="stages,command,recipes,polish,threads,refits",
-                        help="which of stages, command, recipes, polish, threads, refits to run")
+    parser.add_argument("--parts",
+                        default="stages,command,recipes,polish,threads,refits,workers",
+                        help="which of stages, command, recipes, polish, threads, refits, "
+                        "workers to run")
     parser.add_argument("--thread-iterations", type=int, default=200,
                         help="threads: L-BFGS iterations of each timing")
     parser.add_argument("--scores", default="cv-residual",
@@ -586,6 +615,9 @@ def main() -> None:
                         args.thread_iterations, args.seed)
         if "refits" in parts:
             run_refits(load_sets(train_csv, ref_csv).train, args.repeat, args.seed)
+        if "workers" in parts:
+            sets = load_sets(train_csv, ref_csv)
+            run_workers(sets.train, sets.reference, args.seed)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ from error_kinds import cell  # the error-kind study's own cell format, beside t
 
 from demoscrub.atomic import atomic_path
 from demoscrub.experiments.error_kinds import study_rows
-from demoscrub.experiments.generator import DEFAULT_REGIMES, ERROR_KINDS, check_errors
+from demoscrub.experiments.generator import DEFAULT_REGIMES, ERROR_KINDS, REGIMES, check_errors
 
 #: Each policy with the detectors it is compared with.
 COMPARED: dict[str, tuple[str, ...]] = {
@@ -145,7 +145,7 @@ def policy_table(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--regimes", nargs="+", default=list(DEFAULT_REGIMES), choices=DEFAULT_REGIMES
+        "--regimes", nargs="+", default=list(DEFAULT_REGIMES), choices=REGIMES
     )
     parser.add_argument("--kinds", nargs="+", default=list(ERROR_KINDS), choices=ERROR_KINDS)
     parser.add_argument("--shares", nargs="+", type=float, default=[0.08, 0.32])

@@ -39,6 +39,7 @@ from demoscrub.detectors.refit import (
 )
 from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance
 from demoscrub.errors import DemoscrubError
+from demoscrub.fits import fit_all
 from demoscrub.policies.fit import policy_l2
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
@@ -69,18 +70,23 @@ def fold_assignment(train: DemoSet, folds: int, seed: int = 0) -> np.ndarray:
 @dataclass(frozen=True)
 class CrossvalOptions:
     """``folds`` of whole episodes; ``max_iter`` L-BFGS iterations of the trimmed re-fit and
-    ``fold_max_iter`` of each fold's fit; ``batch_size`` demonstrations per forward pass."""
+    ``fold_max_iter`` of each fold's fit; ``batch_size`` demonstrations per forward pass;
+    ``workers`` folds fitted at once (default :func:`~demoscrub.fits.default_workers`; the
+    scores do not depend on it)."""
 
     folds: int = DEFAULT_FOLDS
     max_iter: int = REFIT_MAX_ITER
     fold_max_iter: int = FOLD_MAX_ITER
     batch_size: int = 8192
+    workers: int | None = None
 
     def __post_init__(self) -> None:
         if self.folds < 2:
             raise DemoscrubError(f"folds must be at least 2, got {self.folds}")
         for name in ("max_iter", "fold_max_iter", "batch_size"):
             positive(name, getattr(self, name))
+        if self.workers is not None:
+            positive("workers", self.workers)
 
 
 class HeldOut(NamedTuple):
@@ -115,17 +121,20 @@ def held_out_losses(
         )
         kept = trimmed_rows(refit.scores)
         bar.advance()
-        losses = np.empty(len(train))
-        for f in range(n_folds):
+        def fold_losses(f: int) -> np.ndarray:
             held_out = fold == f
             fitted, _ = trimmed_refit(
                 refit.module, train, reference, kept & ~held_out, l2=l2,
                 max_iter=options.fold_max_iter,
             )
-            losses[held_out] = demonstration_losses(
+            return demonstration_losses(
                 fitted, train.states[held_out], train.actions[held_out], options.batch_size
             )
-            bar.advance()
+
+        losses = np.empty(len(train))
+        each = fit_all(fold_losses, range(n_folds), options.workers, done=bar.advance)
+        for f, fold_loss in enumerate(each):
+            losses[fold == f] = fold_loss
     diagnostics = {
         "n_trimmed": int((~kept).sum()),
         "folds": n_folds,

@@ -50,6 +50,7 @@ from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance
 from demoscrub.detectors.temporal import MAX_SHIFT, lag_scores, threshold
 from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.errors import DemoscrubError
+from demoscrub.fits import fit_all
 from demoscrub.handling import handle_groups
 from demoscrub.policies.fit import policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
@@ -72,7 +73,8 @@ class AutoOptions:
     """``candidates`` (detector names), the ``alphas`` of Algorithm 1 each is handled with, the
     ``validation_share`` of the reference set held out, the L-BFGS budget of each proposal's
     re-fit, ``group_by`` (``"episode"`` when whole episodes are removed), the cross-validation's
-    ``folds`` and the forward passes' ``batch_size``."""
+    ``folds``, the forward passes' ``batch_size`` and the ``workers`` re-fits run at once
+    (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it)."""
 
     candidates: tuple[str, ...] = CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -81,6 +83,7 @@ class AutoOptions:
     group_by: str | None = None
     folds: int = DEFAULT_FOLDS
     batch_size: int = 8192
+    workers: int | None = None
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.candidates if c not in CANDIDATES]
@@ -97,6 +100,14 @@ class AutoOptions:
             )
         positive("refit_max_iter", self.refit_max_iter)
         positive("batch_size", self.batch_size)
+        if self.workers is not None:
+            positive("workers", self.workers)
+
+    def crossval(self) -> CrossvalOptions:
+        """The cross-validation's options."""
+        return CrossvalOptions(
+            folds=self.folds, batch_size=self.batch_size, workers=self.workers
+        )
 
 
 def split_reference(reference: DemoSet, share: float, seed: int) -> tuple[DemoSet, DemoSet]:
@@ -133,10 +144,7 @@ def candidate_scores(
     quiet: bool,
 ) -> dict[str, np.ndarray]:
     """Every candidate's scores, from one cross-validation against ``anchor``."""
-    held = held_out_losses(
-        policy, train, anchor, CrossvalOptions(folds=options.folds, batch_size=options.batch_size),
-        seed=seed, quiet=quiet,
-    )
+    held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     row_tolerance = outlier_tolerance(held.losses[held.kept], train.action_dim)
     row = row_tolerance - held.losses
     scores = {
@@ -272,11 +280,8 @@ def auto(
     start = time.perf_counter()
     anchor, validation = split_reference(reference, options.validation_share, seed)
     if len(validation) < MIN_VALIDATION or len(anchor) < MIN_VALIDATION:
-        fallback = cv_residual(
-            policy, train, reference,
-            CrossvalOptions(folds=options.folds, batch_size=options.batch_size),
-            seed=seed, quiet=quiet,
-        )
+        fallback = cv_residual(policy, train, reference, options.crossval(), seed=seed,
+                               quiet=quiet)
         fallback.diagnostics |= {
             "chosen": RANKING_WHEN_NONE,
             "scored_by": RANKING_WHEN_NONE,
@@ -292,11 +297,12 @@ def auto(
     labels = train.labels(options.group_by) if options.group_by else None
     proposals, masks = propose(scores, options.alphas, labels, len(train))
     l2 = policy_l2(policy)
-    losses = {}
     with progress_bar("choosing the detector (re-fits)", len(masks), quiet) as bar:
-        for key, mask in masks.items():
-            losses[key] = _validation_losses(policy, train, ~mask, validation, options, l2)
-            bar.advance()
+        each = fit_all(
+            lambda mask: _validation_losses(policy, train, ~mask, validation, options, l2),
+            list(masks.values()), options.workers, done=bar.advance,
+        )
+    losses = dict(zip(masks, each, strict=True))
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     chosen_key = choose(losses, removed, validation_clusters(validation))
     name, alpha = proposals[chosen_key][0]

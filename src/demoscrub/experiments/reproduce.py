@@ -10,9 +10,8 @@ process.
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -20,10 +19,12 @@ from multiprocessing import get_context
 import pandas as pd
 import torch
 
+from demoscrub import fits
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.generator import ERROR_KINDS, check_errors, generate_benchmark
 from demoscrub.experiments.paper import run_regime
 from demoscrub.experiments.results import RegimeResult, Settings
+from demoscrub.fits import single_thread
 from demoscrub.progress import progress_bar, relay, relayed_bar, start_relaying
 
 #: Draws the figures of one regime's results: name -> PNG bytes.
@@ -185,17 +186,6 @@ def _run(regime, plan: _Plan, progress):
     return result, images
 
 
-@contextlib.contextmanager
-def single_thread() -> Iterator[None]:
-    """One torch intra-op thread for the block (see the module docstring)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def _local_progress(quiet: bool):
     def factory(description: str, total: int):
         return progress_bar(description, total, quiet=quiet)
@@ -209,6 +199,8 @@ def _local_progress(quiet: bool):
 def _start_worker(queue) -> None:
     start_relaying(queue)
     torch.set_num_threads(1)
+    # The processes already fill the cores: each fits its detectors' re-fits one at a time.
+    fits.MAX_WORKERS = 1
 
 
 def _worker(job, plan: _Plan):
