@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "demoscrub"
 #: from units of lower layers only.
 LAYERS = {
     0: ("errors",),
-    1: ("atomic", "progress", "serial"),
+    1: ("atomic", "fits", "progress", "serial"),
     2: ("data", "nao", "handling", "metrics"),
     3: ("influence", "valuation"),
     4: ("policies",),
