@@ -178,5 +178,7 @@ def sim_nao_command(port, host, render_dir, render_every):
     leave(status)
 
 
-#: The longest sim-nao waits for its qi session to close once stopped.
+#: The longest sim-nao waits for its qi session to close once stopped: shorter than a client's
+#: :data:`~demoscrub.robot.bridge.CLOSE_SECONDS`, because a stopped simulator has no robot left to
+#: rest (docs/robot.md: it leaves within 3 s of the signal).
 SESSION_CLOSE_SECONDS = 3.0
