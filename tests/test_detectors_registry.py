@@ -62,14 +62,14 @@ def test_detector_options_are_validated_once_before_any_work(misled, name, optio
 
 
 def test_only_the_cross_validation_depends_on_the_seed(misled):
-    """The seed deals the folds; the other detectors make no random choice (the paper's takes
-    no seed)."""
+    """The seed deals the folds (and seeds cv-forest's trees); the other detectors make no
+    random choice (the paper's takes no seed)."""
     policy, train, ref, _ = misled
     # auto's seeds split the reference set; test_detectors_select checks it is reproducible.
     for name in [n for n in GENERIC if n not in ("paper", "auto")]:
         one = detect(name, policy, train, ref, seed=0).score
         two = detect(name, policy, train, ref, seed=7).score
-        seeded = {"cv-residual", "cv-episode", "cv-combined"}
+        seeded = {"cv-residual", "cv-episode", "cv-combined", "cv-forest"}
         assert np.array_equal(one, two) == (name not in seeded), name
 
 

@@ -13,6 +13,8 @@ row's own (:mod:`demoscrub.detectors.pooled`).
 seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
 ``temporal``: operator lag, a frame's residual along the motion the policy predicts to another
 frame of its episode (:mod:`demoscrub.detectors.temporal`).
+``cv-forest``: ``cv-residual`` of a random forest fitted on the same demonstrations, policy-free
+(:mod:`demoscrub.detectors.forest`).
 ``knn-shapley``: each demonstration's exact Shapley value for a k-NN policy on the reference set,
 policy-free (:mod:`demoscrub.detectors.knn`).
 ``loo``: each episode's leave-one-out effect on the reference loss by re-fits, exact or sampled,
@@ -29,6 +31,7 @@ from typing import Any
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Detector, Scores
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
+from demoscrub.detectors.forest import cv_forest
 from demoscrub.detectors.kinematic import KinematicOptions, kinematic
 from demoscrub.detectors.knn import KnnShapleyOptions, knn_shapley
 from demoscrub.detectors.loo import LooOptions, loo
@@ -53,6 +56,7 @@ DETECTORS: dict[str, Detector] = {
         Detector("cv-residual", cv_residual, CrossvalOptions, "held-out loss by episode folds"),
         Detector("cv-episode", cv_episode, CrossvalOptions, "held-out loss pooled per episode"),
         Detector("cv-combined", cv_combined, CrossvalOptions, "row or episode beyond tolerance"),
+        Detector("cv-forest", cv_forest, CrossvalOptions, "a random forest's held-out loss"),
         Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
         Detector("temporal", temporal, TemporalOptions, "a frame recording another's action"),
         Detector("knn-shapley", knn_shapley, KnnShapleyOptions, "exact Shapley value, k-NN policy"),
