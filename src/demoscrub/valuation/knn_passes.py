@@ -83,5 +83,9 @@ def compiled():
         import numba
     except ImportError:
         return None
-    jit = numba.njit(nogil=True, cache=True)
-    return jit(forward), jit(backward)
+    try:
+        jit = numba.njit(nogil=True, cache=True)
+        return jit(forward), jit(backward)
+    except RuntimeError:  # no writable cache location: compile afresh in every process
+        jit = numba.njit(nogil=True)
+        return jit(forward), jit(backward)
