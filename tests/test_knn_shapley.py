@@ -324,3 +324,21 @@ def test_neighbours_on_the_command_line_is_the_k_of_the_valued_policy(tmp_path):
         "demoscrub: error: --neighbours does not apply to --detector residual"
     ]
     assert not out.exists()
+
+
+def test_without_a_writable_cache_the_loops_are_compiled_afresh(monkeypatch):
+    numba = pytest.importorskip("numba")
+    real = numba.njit
+
+    def njit(*args, cache=False, **options):
+        if cache:
+            raise RuntimeError("cannot cache function: no locator available for file")
+        return real(*args, **options)
+
+    monkeypatch.setattr(numba, "njit", njit)
+    passes = knn_passes.compiled.__wrapped__()
+    monkeypatch.setattr(knn_passes, "compiled", lambda: passes)
+    states, actions, ref_states, ref_actions = tied_set(8, 3, seed=1)
+    loops = knn_shapley_values(states, actions, ref_states, ref_actions, k=2, compiled=True)
+    vectorised = knn_shapley_values(states, actions, ref_states, ref_actions, k=2, compiled=False)
+    np.testing.assert_allclose(loops, vectorised, rtol=0, atol=1e-14)
