@@ -28,8 +28,8 @@ def table():
 
 def test_table_has_a_row_per_detector_with_consistent_counts(table):
     assert list(table["detector"]) == [
-        "paper", "residual", "refit-residual", "cv-residual", "cv-combined", "kinematic",
-        "knn-shapley", "auto",
+        "paper", "residual", "refit-residual", "cv-residual", "cv-combined", "cv-forest",
+        "kinematic", "knn-shapley", "auto",
     ]
     assert (table["misleading_removed"] <= table["n_removed"]).all()
     assert (table["misleading_removed"] <= table["n_misleading"]).all()
