@@ -11,6 +11,10 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
   it: remove nothing);
 - ``best``: the lowest validation loss.
 
+Every rule is applied to the proposals of each candidate set of ``--subsets`` (``default``: the
+default candidates; ``+cv-forest``: and the forest's ``cv-forest``; ``all``: and ``cv-forest+cv``),
+so one run compares the candidate sets on the same re-fits.
+
 Test data is only read to judge; no rule sees it. Writes the per-proposal rows with ``--csv``.
 
     .venv/bin/python benchmarks/auto_choice.py [--regimes sessions] [--kinds glitch lag] [--csv f]
@@ -29,6 +33,8 @@ from error_kinds import cell  # the sibling script (benchmarks/ is on the path w
 from demoscrub.atomic import atomic_path
 from demoscrub.detectors.residual import demonstration_losses
 from demoscrub.detectors.select import (
+    CANDIDATES,
+    DEFAULT_CANDIDATES,
     AutoOptions,
     candidate_scores,
     choose,
@@ -44,6 +50,27 @@ from demoscrub.policies.fit import derivation_for, fit_policy, policy_l2, refit_
 from demoscrub.policies.io import TrainedPolicy
 
 RULES = ("one-se", "z2", "gated", "best")
+SUBSETS = {
+    "default": DEFAULT_CANDIDATES,
+    "+cv-forest": (*DEFAULT_CANDIDATES, "cv-forest"),
+    "all": CANDIDATES,
+}
+
+
+def restricted(proposals, names):
+    """The removals (keys) that a detector in ``names``, or removing nothing, proposes."""
+    return [key for key, pairs in proposals.items()
+            if key == () or any(name in names for name, _ in pairs)]
+
+
+def picks_of(losses, removed, clusters):
+    """What each rule picks from ``losses``."""
+    return {
+        "one-se": choose(losses, removed, clusters),
+        "z2": choose_gated(losses, removed, clusters, bound=2.0),
+        "gated": choose_gated(losses, removed, clusters),
+        "best": min(losses, key=lambda k: losses[k].mean()),
+    }
 
 
 def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
@@ -57,14 +84,17 @@ def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
 
 
 def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
-              retrain=False):
+              retrain=False, subsets=("default",), views=1):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
-    bench = bench or generate_benchmark(regime, small=True, seed=seed, errors=errors)
+    bench = bench or generate_benchmark(regime, small=True, seed=seed, errors=errors, views=views)
     train = bench.clean if share == 0 else bench.corrupted[share]
     misleading = (np.zeros(len(train), bool) if share == 0
                   else bench.labels[share]["misleading"].to_numpy() == 1)
-    options = AutoOptions() if refit_iter is None else AutoOptions(refit_max_iter=refit_iter)
+    names = sorted({name for subset in subsets for name in SUBSETS[subset]},
+                   key=CANDIDATES.index)
+    options = AutoOptions(candidates=tuple(names),
+                          **({} if refit_iter is None else {"refit_max_iter": refit_iter}))
     start = time.perf_counter()
     base, _ = fit_policy(train, policy_name, seed=seed, **derivation_for(False))
     anchor, validation = split_reference(bench.reference, options.validation_share, seed)
@@ -97,12 +127,11 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
                              "pcrs": pcrs, "oracle": oracle, "misleading": misleading,
                              "clusters": clusters})
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
-    picks = {
-        "one-se": choose(losses, removed, clusters),
-        "z2": choose_gated(losses, removed, clusters, bound=2.0),
-        "gated": choose_gated(losses, removed, clusters),
-        "best": min(losses, key=lambda k: losses[k].mean()),
-    }
+    picks = {}
+    for subset in subsets:
+        keys = restricted(proposals, SUBSETS[subset])
+        chosen_by = picks_of({k: losses[k] for k in keys}, removed, clusters)
+        picks |= {(subset, rule): key for rule, key in chosen_by.items()}
     derived = {}
 
     def rederived(mask):
@@ -116,7 +145,7 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
         return derived[key]
 
     chosen = []
-    for rule, key in picks.items():
+    for (subset, rule), key in picks.items():
         mask = masks[key]
         full = {}
         if retrain:
@@ -125,7 +154,9 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
             full["derived_gap"] = gap_recovered(full["derived_none"], full["derived"],
                                                 full["derived_oracle"], 2.0)
         chosen.append(label | full | {
-            "rule": rule, "proposal": proposals[key][0][0], "n_removed": int(mask.sum()),
+            "subset": subset, "rule": rule,
+            "proposal": next((n for n, _ in proposals[key] if n in SUBSETS[subset]), "none"),
+            "n_removed": int(mask.sum()),
             "precision": float(misleading[mask].mean()) if mask.any() else None,
             "recall": float(mask[misleading].mean()) if misleading.any() else None,
             "pcr_none": pcrs[()], "pcr": pcrs[key], "pcr_oracle": oracle,
@@ -133,6 +164,11 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
             "refits": len(masks), "seconds": time.perf_counter() - start,
         })
     return rows, chosen
+
+
+def choice(row) -> str:
+    """A rule's name, with its candidate set's unless that is the default."""
+    return row["rule"] if row["subset"] == "default" else f"{row['subset']} {row['rule']}"
 
 
 def main() -> None:
@@ -151,7 +187,12 @@ def main() -> None:
     parser.add_argument("--refit-iter", type=int, help="L-BFGS iterations of each re-fit")
     parser.add_argument("--retrain", action="store_true",
                         help="also derive each rule's choice in full and report its test PCR")
+    parser.add_argument("--subsets", nargs="+", default=["default"], choices=list(SUBSETS),
+                        help="the candidate sets the rules choose among")
+    parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
     args = parser.parse_args()
+    extra = {"refit_iter": args.refit_iter, "retrain": args.retrain,
+             "subsets": tuple(args.subsets), "views": args.views}
     start = time.perf_counter()
     rows, chosen, evidence = [], [], []
     for regime in args.regimes:
@@ -159,38 +200,40 @@ def main() -> None:
         jobs = [] if args.mixed_only else [(k,) for k in kinds]
         jobs += [] if args.no_mixed or len(kinds) < 2 else [tuple(kinds)]
         for seed in args.clean_seeds:
-            r, c = study_set(regime, ("glitch",), 0, seed, args.policy, keep=evidence,
-                             refit_iter=args.refit_iter, retrain=args.retrain)
+            r, c = study_set(regime, ("glitch",), 0, seed, args.policy, keep=evidence, **extra)
             rows += r
             chosen += c
             print(f"{regime} clean seed {seed}: " + ", ".join(
-                f"{x['rule']} {x['n_removed']}" for x in c), flush=True)
+                f"{choice(x)} {x['n_removed']}" for x in c), flush=True)
         for errors in jobs:
             errors = check_errors(errors, regime)
-            bench = generate_benchmark(regime, small=True, seed=args.seed, errors=errors)
+            bench = generate_benchmark(regime, small=True, seed=args.seed, errors=errors,
+                                       views=args.views)
             for share in args.shares:
                 r, c = study_set(regime, errors, share, args.seed, args.policy, bench, evidence,
-                                 args.refit_iter, args.retrain)
+                                 **extra)
                 rows += r
                 chosen += c
                 print(f"{regime} {'+'.join(errors)} {share:g}: " + ", ".join(
-                    f"{x['rule']} {x['n_removed']} (prec {cell(x['precision'])}, pcr "
+                    f"{choice(x)} {x['n_removed']} (prec {cell(x['precision'])}, pcr "
                     f"{x['pcr']:.1f}/{x['pcr_oracle']:.1f} from {x['pcr_none']:.1f})" for x in c),
                     flush=True)
     table = pd.DataFrame(chosen)
+    table["choice"] = [choice(x) for _, x in table.iterrows()]
+    choices = list(dict.fromkeys(table.choice))
     print()
     print("| regime | errors | share | seed | " + " | ".join(
-        f"{r}: removed, precision, PCR" for r in RULES) + " | none / oracle PCR |")
-    print("|" + "---|" * (5 + len(RULES)))
+        f"{r}: removed, precision, PCR" for r in choices) + " | none / oracle PCR |")
+    print("|" + "---|" * (5 + len(choices)))
     for _, group in table.groupby(["regime", "errors", "share", "seed"], sort=False):
         first = group.iloc[0]
         cells = [f"{int(g.n_removed)}, {cell(g.precision)}, {g.pcr:.1f}"
-                 for _, g in group.set_index("rule").loc[list(RULES)].iterrows()]
+                 for _, g in group.set_index("choice").loc[choices].iterrows()]
         print(f"| {first.regime} | {first.errors} | {first.share:g} | {first.seed} | "
               + " | ".join(cells) + f" | {first.pcr_none:.1f} / {first.pcr_oracle:.1f} |")
     print()
-    for rule in RULES:
-        t = table[table.rule == rule]
+    for rule in choices:
+        t = table[table.choice == rule]
         clean = t[t.share == 0]
         bad = t[t.share > 0]
         lost = 100 * clean.n_removed / clean.n_train

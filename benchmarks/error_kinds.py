@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--detectors", nargs="+", default=list(STUDY_DETECTORS))
     parser.add_argument("--no-mixed", action="store_true", help="skip the mixture of all kinds")
     parser.add_argument("--csv", help="also write the table to this CSV file")
+    parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
     args = parser.parse_args()
     start = time.perf_counter()
     table = error_kind_table(
@@ -66,12 +67,14 @@ def main() -> None:
         seed=args.seed,
         policy=args.policy,
         quiet=False,
+        views=args.views,
     )
     if args.csv:
         with atomic_path(args.csv) as tmp:
             table.to_csv(tmp, index=False)
     print(
-        f"{'full' if args.full else 'small'} sets, policy {args.policy}, seed {args.seed}, "
+        f"{'full' if args.full else 'small'} sets, {args.views} view(s), policy {args.policy}, "
+        f"seed {args.seed}, "
         f"{time.perf_counter() - start:.0f} s"
     )
     print("| " + " | ".join(COLUMNS) + " |\n|" + "---|" * len(COLUMNS))

@@ -172,3 +172,25 @@ def test_the_gate_keeps_everything_unless_a_removal_beats_nothing_by_the_bound()
 def test_the_bound_grows_with_the_number_of_removals_proposed():
     bounds = [significance_bound(k) for k in (1, 5, 20)]
     assert bounds == sorted(bounds) and np.isclose(bounds[2], 2.8070338, atol=1e-6)
+
+
+
+def test_the_forest_candidates_are_the_forest_cross_validation_against_the_anchor_part():
+    from demoscrub.detectors.crossval import cv_residual
+    from demoscrub.detectors.forest import cv_forest
+
+    train, ref, _ = make_sets(n_train=200, n_ref=80, bad_frac=0.1, seed=10)
+    policy, _ = fit_policy(train, "linear")
+    options = AutoOptions(candidates=("cv-residual", "cv-forest", "cv-forest+cv"))
+    anchor, _ = split_reference(ref, options.validation_share, seed=2)
+    scores = candidate_scores(policy, train, anchor, options, seed=2, quiet=True)
+    assert list(scores) == ["cv-residual", "cv-forest", "cv-forest+cv"]
+    forest = cv_forest(policy, train, anchor, options.crossval(), seed=2)
+    row = cv_residual(policy, train, anchor, options.crossval(), seed=2)
+    np.testing.assert_array_equal(scores["cv-forest"], forest.score)
+    np.testing.assert_array_equal(scores["cv-residual"], row.score)
+    # Each as the share of its own tolerance, the smaller of the two.
+    shares = np.minimum(forest.score / forest.diagnostics["tolerance"],
+                        row.score / row.diagnostics["tolerance"])
+    np.testing.assert_allclose(scores["cv-forest+cv"], shares, rtol=1e-12)
+    assert "cv-forest" not in AutoOptions().candidates  # asked for, not a default

@@ -21,6 +21,7 @@ from demoscrub.experiments.generator import (
     write_benchmark,
 )
 from demoscrub.experiments.reproduce import check_error_kinds
+from demoscrub.experiments.views import MAX_VIEWS
 from demoscrub.policies.nao_imitation import NaoImitationPolicy
 from demoscrub.progress import progress_bar
 
@@ -44,9 +45,12 @@ def benchmark() -> None:
               help="Kinds of misleading demonstrations, comma-separated, mixed in about equal "
               f"shares: {', '.join(ERROR_KINDS)} (lag: sessions regime only; see "
               "docs/benchmark.md).")
+@click.option("--views", default=1, show_default=True, type=click.IntRange(1, MAX_VIEWS),
+              help="Camera views of each moment, one row each sharing the recorded action; "
+              "an error of one image is in one view only (docs/benchmark.md).")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: str,
-                  quiet: bool) -> None:
+                  views: int, quiet: bool) -> None:
     """The behaviour-imitation task of the paper, simulated: keypoints of a performer -> 8 Nao arm
     angles; clean and 2-32 % misleading training sets, a teacher's reference and test sets."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -62,7 +66,8 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
     with progress_bar("nao-imitation", total=len(regimes), quiet=quiet) as bar:
         for name in regimes:
             bar.update(info=name)
-            benches[name] = generate_benchmark(name, small=small, seed=seed, errors=kinds)
+            benches[name] = generate_benchmark(name, small=small, seed=seed, errors=kinds,
+                                               views=views)
             bar.advance()
     # Every regime's folder or none: a failure in the second leaves no half of the first.
     with all_or_nothing() as staging:

@@ -13,6 +13,9 @@ row's own (:mod:`demoscrub.detectors.pooled`).
 seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
 ``temporal``: operator lag, a frame's residual along the motion the policy predicts to another
 frame of its episode (:mod:`demoscrub.detectors.temporal`).
+``views``: with several camera views of a moment, how far each view's action is from the
+moment's median; ``cv-moment``: the held-out losses pooled over a moment's views, with the row's
+own (:mod:`demoscrub.detectors.views`).
 ``cv-forest``: ``cv-residual`` of a random forest fitted on the same demonstrations, policy-free
 (:mod:`demoscrub.detectors.forest`).
 ``knn-shapley``: each demonstration's exact Shapley value for a k-NN policy on the reference set,
@@ -41,6 +44,7 @@ from demoscrub.detectors.refit import RefitOptions, refit_residual
 from demoscrub.detectors.residual import ResidualOptions, residual
 from demoscrub.detectors.select import AutoOptions, auto
 from demoscrub.detectors.temporal import TemporalOptions, temporal
+from demoscrub.detectors.views import ViewsOptions, cv_moment, views
 from demoscrub.errors import DemoscrubError, check_choice
 from demoscrub.policies.io import TrainedPolicy, policy_name
 
@@ -57,6 +61,8 @@ DETECTORS: dict[str, Detector] = {
         Detector("cv-episode", cv_episode, CrossvalOptions, "held-out loss pooled per episode"),
         Detector("cv-combined", cv_combined, CrossvalOptions, "row or episode beyond tolerance"),
         Detector("cv-forest", cv_forest, CrossvalOptions, "a random forest's held-out loss"),
+        Detector("views", views, ViewsOptions, "a view's action against its moment's others"),
+        Detector("cv-moment", cv_moment, CrossvalOptions, "row or moment beyond tolerance"),
         Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
         Detector("temporal", temporal, TemporalOptions, "a frame recording another's action"),
         Detector("knn-shapley", knn_shapley, KnnShapleyOptions, "exact Shapley value, k-NN policy"),

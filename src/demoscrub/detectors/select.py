@@ -44,11 +44,13 @@ from demoscrub.detectors.crossval import (
     fold_assignment,
     held_out_losses,
 )
+from demoscrub.detectors.forest import cv_forest
 from demoscrub.detectors.kinematic import applies, kinematic_scores
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance, residual_scores
-from demoscrub.detectors.temporal import MAX_SHIFT, lag_scores, threshold
+from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, threshold
 from demoscrub.detectors.temporal import applies as has_frames
+from demoscrub.detectors.views import agreement_scores, moment_scores, moments
 from demoscrub.errors import DemoscrubError
 from demoscrub.fits import fit_all
 from demoscrub.handling import handle_groups
@@ -56,10 +58,13 @@ from demoscrub.policies.fit import policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
-CANDIDATES = (
+DEFAULT_CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv", "temporal", "temporal+cv",
+    "kinematic+cv", "temporal", "temporal+cv", "views", "views+cv", "cv-moment",
 )
+#: Every candidate ``auto`` can weigh; the policy-free forest's (``cv-forest``, ``cv-forest+cv``)
+#: only when asked for.
+CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
@@ -76,7 +81,7 @@ class AutoOptions:
     ``folds``, the forward passes' ``batch_size`` and the ``workers`` re-fits run at once
     (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it)."""
 
-    candidates: tuple[str, ...] = CANDIDATES
+    candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
     validation_share: float = 0.5
     refit_max_iter: int = FOLD_MAX_ITER
@@ -163,11 +168,23 @@ def candidate_scores(
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
+    codes = moments(train)
+    if codes is not None:
+        agreement, _ = agreement_scores(train.actions, codes)
+        scores["views"] = agreement
+        scores["views+cv"] = np.minimum(agreement, row)  # both in units of the loss
+        scores["cv-moment"] = np.minimum(row, moment_scores(held.losses, codes)[0])
     if has_frames(train):
         predictions = policy.predict(train.states, filtered=False)
-        lag, _ = lag_scores(train.actions, predictions, train.episodes)
+        lag, _ = frame_lags(train, predictions)
         scores["temporal"] = lag
         scores["temporal+cv"] = np.minimum(lag / threshold(MAX_SHIFT), row / row_tolerance)
+    if {"cv-forest", "cv-forest+cv"} & set(options.candidates):
+        forest = cv_forest(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
+        scores["cv-forest"] = forest.score
+        scores["cv-forest+cv"] = np.minimum(
+            forest.score / forest.diagnostics["tolerance"], row / row_tolerance
+        )
     return {name: scores[name] for name in options.candidates if name in scores}
 
 

@@ -18,7 +18,10 @@ above 1). A frame is flagged when for some d in +-1..``max_shift`` both hold and
     score_t = min_d max(z_0, |m_d| / 2) - z_d
 
 It needs the rows of an episode in time order (as every reader gives them) and says nothing
-about frames that do not move: a still pose looks the same at any lag.
+about frames that do not move: a still pose looks the same at any lag. Where a moment has several
+camera views (rows sharing an episode and a ``frame``, :mod:`demoscrub.detectors.views`), the
+frames are the moments: each moment's median recorded action and mean prediction over its views,
+and every view gets its moment's score.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
 from demoscrub.detectors.pooled import MAD_TO_STD
 from demoscrub.detectors.residual import OUTLIER_QUANTILE
+from demoscrub.detectors.views import moment_median, moments
 from demoscrub.errors import DemoscrubError
 from demoscrub.policies.io import TrainedPolicy
 
@@ -125,6 +129,22 @@ def lag_scores(
     return scores, shifts
 
 
+def frame_lags(
+    demos: DemoSet, predictions: np.ndarray, max_shift: int = MAX_SHIFT, window: int = 1
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lag_scores` of ``demos``' rows, or of its moments when a moment has several views
+    (module docstring)."""
+    codes = moments(demos)
+    if codes is None:
+        return lag_scores(demos.actions, predictions, demos.episodes, max_shift, window)
+    _, first = np.unique(codes, return_index=True)
+    actions = moment_median(demos.actions, codes)[first]
+    mean = pd.DataFrame(predictions).groupby(codes).mean().to_numpy()
+    scores, shifts = lag_scores(actions, mean, np.asarray(demos.episodes)[first], max_shift,
+                                window)
+    return scores[codes], shifts[codes]
+
+
 def temporal(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -145,9 +165,7 @@ def temporal(
         )
     start = time.perf_counter()
     predictions = policy.predict(train.states, filtered=False)
-    scores, shifts = lag_scores(
-        train.actions, predictions, train.episodes, options.max_shift, options.window
-    )
+    scores, shifts = frame_lags(train, predictions, options.max_shift, options.window)
     flagged = shifts[scores < 0]
     diagnostics = {
         "threshold": threshold(options.max_shift),

@@ -65,9 +65,11 @@ def study_rows(
     seed: int,
     policy: str,
     bar,
+    views: int = 1,
 ) -> list[dict]:
-    """One row per share and detector for one regime and mixture of error kinds."""
-    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
+    """One row per share and detector for one regime and mixture of error kinds, each moment
+    seen by ``views`` cameras."""
+    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
     rows = []
     for share in shares:
         train = bench.corrupted[share]
@@ -98,6 +100,7 @@ def study_rows(
                 "regime": regime,
                 "errors": "+".join(errors) if len(errors) < len(ERROR_KINDS) else "all",
                 "share": share,
+                "views": views,
                 "policy": policy,
                 "detector": scores.diagnostics.get("chosen", name) if name == "auto" else name,
                 "auto": name == "auto",
@@ -138,10 +141,12 @@ def error_kind_table(
     policy: str = "nao-imitation",
     compared: Mapping[str, Sequence[str]] | None = None,
     quiet: bool = True,
+    views: int = 1,
 ) -> pd.DataFrame:
     """The study's table (module docstring): one row per regime, mixture, share, policy and
     detector. Each kind is run alone, and with ``mixed`` all of a regime's kinds together;
-    ``compared`` adds other policies, each with its detectors, on the same sets."""
+    ``compared`` adds other policies, each with its detectors, on the same sets; every moment is
+    seen by ``views`` cameras."""
     blocks = [(policy, tuple(detectors)), *((p, tuple(d)) for p, d in (compared or {}).items())]
     jobs = []
     for regime in regimes:
@@ -156,6 +161,7 @@ def error_kind_table(
             for name, names in blocks:
                 bar.update(info=f"{regime} {'+'.join(errors)} {name}")
                 rows += study_rows(
-                    regime, errors, shares, names, small=small, seed=seed, policy=name, bar=bar
+                    regime, errors, shares, names, small=small, seed=seed, policy=name, bar=bar,
+                    views=views,
                 )
     return pd.DataFrame(rows)

@@ -71,12 +71,14 @@ from demoscrub.experiments.performer import (
     OTHER_SIDE,
     SNAP_KEYPOINTS,
     STATE_NAMES,
+    Body,
     observe,
     sample_bodies,
     sample_cameras,
     snap_keypoints,
     swap_sides,
 )
+from demoscrub.experiments.views import Views, check_views, film_views, shown
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
 
 ACTION_NAMES: tuple[str, ...] = tuple(f"action.{name}" for name in JOINT_NAMES)
@@ -181,7 +183,7 @@ class Recording:
 
     ``behaviour`` codes index ``behaviour_names``; ``frame`` is the motion-capture frame of each
     capture in its clip (``mocap``); ``draw_poses`` gives the poses misleading demonstrators
-    record instead.
+    record instead; ``body`` is the performer's body of each capture.
     """
 
     true_angles: np.ndarray
@@ -193,6 +195,7 @@ class Recording:
     behaviour_names: tuple[str, ...] = BEHAVIOUR_NAMES
     frame: np.ndarray | None = None
     draw_poses: PoseDraw = generated_poses
+    body: Body | None = None
 
 
 @dataclass
@@ -216,6 +219,7 @@ class NaoBenchmark:
     seed: int
     truth: np.ndarray = field(repr=False)
     errors: tuple[str, ...] = ("glitch",)
+    views: int = 1
 
 
 def kinesthetic_actions(
@@ -292,9 +296,10 @@ def record_iid(n: int, demonstrator: Demonstrator, rng: np.random.Generator) -> 
     """``n`` independent captures: behaviour, pose, body, camera and skill drawn for each."""
     behaviour = sample_behaviours(n, rng)
     angles = sample_poses(behaviour, rng)
-    states = observe(angles, sample_bodies(n, rng), sample_cameras(n, rng), rng)
+    body = sample_bodies(n, rng)
+    states = observe(angles, body, sample_cameras(n, rng), rng)
     error_std = rng.uniform(*demonstrator.joint_error, size=n)
-    return Recording(angles, behaviour, np.arange(n), states, error_std)
+    return Recording(angles, behaviour, np.arange(n), states, error_std, body=body)
 
 
 def record_sessions(
@@ -321,20 +326,22 @@ def record_sessions(
         2 * np.pi * frame[:, None] / MOTION_PERIOD_FRAMES + phase[episode]
     )
     angles = clip_to(instance[episode] + motion, HARDWARE_LIMITS)
-    states, error_std = _film_sessions(angles, performer, performers, demonstrator, rng)
-    return Recording(angles, episode_behaviour[episode], episode, states, error_std, performer)
+    states, error_std, body = _film_sessions(angles, performer, performers, demonstrator, rng)
+    return Recording(angles, episode_behaviour[episode], episode, states, error_std, performer,
+                     body=body)
 
 
 def _film_sessions(angles: np.ndarray, performer: np.ndarray, performers: int,
-                   demonstrator: Demonstrator, rng: Rng) -> tuple[np.ndarray, np.ndarray]:
-    """States and error standard deviations of captures ``angles`` shown by ``performer``: a
-    body, :data:`CAMERAS_PER_SESSION` fixed cameras and a demonstrator's skill per session."""
+                   demonstrator: Demonstrator, rng: Rng) -> tuple[np.ndarray, np.ndarray, Body]:
+    """States, error standard deviations and bodies of captures ``angles`` shown by
+    ``performer``: a body, :data:`CAMERAS_PER_SESSION` fixed cameras and a demonstrator's skill
+    per session."""
     body = sample_bodies(performers, rng).take(performer)
     cameras = sample_cameras(performers * CAMERAS_PER_SESSION, rng)
     view = rng.integers(CAMERAS_PER_SESSION, size=len(angles))
     states = observe(angles, body, cameras.take(performer * CAMERAS_PER_SESSION + view), rng)
     error_std = rng.uniform(*demonstrator.joint_error, size=performers)[performer]
-    return states, error_std
+    return states, error_std, body
 
 
 def episode_span(step: int) -> int:
@@ -405,10 +412,10 @@ def record_mocap(
     source = start[episode] + frame * steps[clip]
     first_frame = np.cumsum([0, *(len(c) for c in clips[:-1])])
     angles = np.concatenate([mocap.nao_poses(c) for c in clips])[first_frame[clip] + source]
-    states, error_std = _film_sessions(angles, performer, performers, demonstrator, rng)
+    states, error_std, body = _film_sessions(angles, performer, performers, demonstrator, rng)
     return Recording(angles, clip, episode, states, error_std, performer,
                      behaviour_names=tuple(c.name for c in clips), frame=source,
-                     draw_poses=PosePool(clip, angles))
+                     draw_poses=PosePool(clip, angles), body=body)
 
 
 def check_errors(errors: Sequence[str], regime: str) -> tuple[str, ...]:
@@ -684,11 +691,35 @@ def _demoset(prefix: str, recording: Recording, actions: np.ndarray, regime: str
     )
 
 
+def _repeated(recording: Recording, views: Views, states: np.ndarray) -> Recording:
+    """``recording`` with a row per view, showing ``states``; ``frame`` is the moment's
+    motion-capture frame, or its position in its episode."""
+    frame = recording.frame if recording.frame is not None else _frames(recording.episode)
+    m = views.moment
+    return replace(
+        recording, true_angles=recording.true_angles[m], behaviour=recording.behaviour[m],
+        episode=recording.episode[m], states=states, error_std=recording.error_std[m],
+        performer=None if recording.performer is None else recording.performer[m],
+        frame=frame[m], body=None,
+    )
+
+
+def _viewed_demoset(prefix: str, recording: Recording, actions: np.ndarray, regime: str,
+                    filmed: dict[str, Views]) -> DemoSet:
+    """The clean set of ``recording``, with every view of a moment when ``filmed`` has them."""
+    if not filmed:
+        return _demoset(prefix, recording, actions, regime)
+    v = filmed[prefix]
+    return _demoset(prefix, _repeated(recording, v, v.of(recording.states)), actions[v.moment],
+                    regime)
+
+
 def generate_benchmark(
     regime: str = "iid",
     small: bool = False,
     seed: int = 0,
     errors: Sequence[str] = ("glitch",),
+    views: int = 1,
 ) -> NaoBenchmark:
     """Generate the clean and corrupted training sets, the reference and the test set.
 
@@ -704,10 +735,16 @@ def generate_benchmark(
     errors
         Kinds of misleading demonstrations, from :data:`ERROR_KINDS`, mixed in about equal
         shares; ``lag`` needs episodes of consecutive frames (``sessions``, ``mocap``).
+    views
+        Camera views of each moment (:mod:`demoscrub.experiments.views`): the sets' sizes and
+        misleading shares count moments, each of ``views`` rows; with more than one view every
+        set has a ``frame`` column (the moment's position in its episode, or its motion-capture
+        frame), and a one-image error is in one view only.
     """
     if regime not in REGIMES:
         raise DemoscrubError(f"unknown regime {regime!r}; expected one of {', '.join(REGIMES)}")
     errors = check_errors(errors, regime)
+    views = check_views(views)
     sizes = SMALL_SIZES if small else PAPER_SIZES
     train_rng, reference_rng, test_rng, misleading_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
@@ -736,7 +773,12 @@ def generate_benchmark(
     clean_actions = kinesthetic_actions(
         train.true_angles, train.error_std, train.episode, train_rng
     )
-    clean = _demoset("train", train, clean_actions, regime)
+    filmed = {}
+    if views > 1:
+        views_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(5)[4])
+        filmed = {name: film_views(rec.true_angles, rec.body, rec.performer, views, views_rng)
+                  for name, rec in (("train", train), ("ref", reference), ("test", test))}
+    clean = _viewed_demoset("train", train, clean_actions, regime, filmed)
     corruption = _corrupt(train, clean_actions, errors, round(max(MISLEADING_SHARES) * sizes.train),
                           misleading_rng)
     corrupted, labels = {}, {}
@@ -749,33 +791,45 @@ def generate_benchmark(
         misleading[rows] = 1
         kind = np.full(sizes.train, "", dtype=object)
         kind[rows] = corruption.kind[taken]
-        corrupted[share] = _demoset("train", replace(train, states=states), actions, regime)
+        truth, clean_states = train.true_angles, train.states
+        if filmed:
+            v = filmed["train"]
+            show = shown(v, kind)
+            misleading = misleading[v.moment] * show
+            kind = np.where(misleading == 1, kind[v.moment], "").astype(object)
+            actions = np.where(show[:, None], actions[v.moment], clean_actions[v.moment])
+            states = v.of(states)
+            truth, clean_states = train.true_angles[v.moment], v.of(train.states)
+            corrupted[share] = _demoset("train", _repeated(train, v, states), actions, regime)
+        else:
+            corrupted[share] = _demoset("train", replace(train, states=states), actions, regime)
         labels[share] = pd.DataFrame({
             "id": corrupted[share].ids,
             "misleading": misleading,
             "kind": kind,
-            "angle_error": np.linalg.norm(actions - train.true_angles, axis=1),
-            "state_error": np.linalg.norm(states - train.states, axis=1),
+            "angle_error": np.linalg.norm(actions - truth, axis=1),
+            "state_error": np.linalg.norm(states - clean_states, axis=1),
         })
     return NaoBenchmark(
         clean=clean,
         corrupted=corrupted,
         labels=labels,
-        reference=_demoset(
+        reference=_viewed_demoset(
             "ref", reference,
             kinesthetic_actions(reference.true_angles, reference.error_std, reference.episode,
                                 reference_rng),
-            regime,
+            regime, filmed,
         ),
-        test=_demoset(
+        test=_viewed_demoset(
             "test", test,
             kinesthetic_actions(test.true_angles, test.error_std, test.episode, test_rng),
-            regime,
+            regime, filmed,
         ),
         regime=regime,
         seed=seed,
-        truth=train.true_angles,
+        truth=train.true_angles[filmed["train"].moment] if filmed else train.true_angles,
         errors=errors,
+        views=views,
     )
 
 
@@ -796,6 +850,7 @@ def benchmark_metadata(bench: NaoBenchmark) -> dict:
         "misleading_counts": {share_tag(s): int(frame["misleading"].sum())
                               for s, frame in bench.labels.items()},
         "errors": list(bench.errors),
+        "views": bench.views,
         "misleading_counts_by_kind": {
             share_tag(s): {kind: int((frame["kind"] == kind).sum()) for kind in bench.errors}
             for s, frame in bench.labels.items()
@@ -840,7 +895,7 @@ Generated by `demoscrub benchmark nao-imitation`; see docs/benchmark.md for the 
 - `reference.csv` ({reference}) and `test.csv` ({test}): demonstrations by the teacher.
 - Columns: `id`, `episode`, `state.*` (keypoint pixels), `action.*` (Nao angles, rad),
   `behaviour` (the behaviour the performer shows){performer}.
-- `benchmark.json`: sizes, counts (per error kind too) and generation settings.{motion}
+- `benchmark.json`: sizes, counts (per error kind too) and generation settings.{motion}{views}
 
 Error kinds, in about equal shares of the misleading demonstrations:
 {errors}
@@ -850,6 +905,11 @@ MOCAP_README = """
 - Motion: real human motion capture, the DeepMimic humanoid clips of the pybullet package
   (`pybullet_data/data/motions/humanoid3d_<behaviour>.txt`), retargeted to the Nao's arms; the
   training, reference and test sets show disjoint time blocks of every clip."""
+
+VIEWS_README = """
+- Views: every moment is seen by {views} cameras, one row each, consecutive and in random order;
+  the rows of one moment share its `episode` and `frame` and the recorded action. An error of the
+  moment is in all its rows, an error of one image (glitch, swap, snap) in one row only."""
 
 ERROR_DESCRIPTIONS = {
     "glitch": "single captures record another behaviour's pose (>= {min_distance} rad away)",
@@ -896,9 +956,11 @@ def write_benchmark(
     target("README.md").write_text(README.format(
         regime=bench.regime, seed=bench.seed, train=len(bench.clean),
         reference=len(bench.reference), test=len(bench.test), errors=errors,
-        performer="" if bench.regime == "iid" else ", `performer`" + (
+        performer=("" if bench.regime == "iid" else ", `performer`") + (
             ",\n  `frame` (the motion-capture frame of the capture in the behaviour's clip)"
-            if bench.regime == "mocap" else ""),
+            if bench.regime == "mocap" else
+            ",\n  `frame` (the moment's position in its episode)" if bench.views > 1 else ""),
         motion=MOCAP_README if bench.regime == "mocap" else "",
+        views="" if bench.views == 1 else VIEWS_README.format(views=bench.views),
     ))
     return [*written, out_dir / "benchmark.json", out_dir / "README.md"]

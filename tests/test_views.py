@@ -1,0 +1,180 @@
+"""Several camera views of a moment: the benchmark films them, and the detectors use them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from conftest import make_sets
+
+from demoscrub.cli.main import cli
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.crossval import held_out_losses
+from demoscrub.detectors.residual import outlier_tolerance
+from demoscrub.detectors.select import AutoOptions, candidate_scores
+from demoscrub.detectors.temporal import frame_lags, lag_scores
+from demoscrub.detectors.views import (
+    agreement_scores,
+    cv_moment,
+    moment_median,
+    moments,
+    views,
+)
+from demoscrub.errors import DemoscrubError
+from demoscrub.experiments.generator import generate_benchmark
+from demoscrub.pipeline import fit_policy
+
+V = 3
+
+
+@pytest.fixture(scope="module")
+def filmed():
+    """The small sessions benchmark with glitches, swaps and mirrors, once with one view and
+    once with three."""
+    kinds = ("glitch", "mirror", "swap")
+    return (generate_benchmark("sessions", small=True, seed=1, errors=kinds),
+            generate_benchmark("sessions", small=True, seed=1, errors=kinds, views=V))
+
+
+def by_moment(demos: DemoSet) -> np.ndarray:
+    codes = moments(demos)
+    assert codes is not None
+    return codes
+
+
+def test_the_views_of_a_moment_are_consecutive_rows_sharing_its_action(filmed):
+    one, three = filmed
+    clean = three.clean
+    assert len(clean) == V * len(one.clean) and len(three.reference) == V * len(one.reference)
+    codes = by_moment(clean)
+    np.testing.assert_array_equal(codes, np.repeat(np.arange(len(one.clean)), V))
+    np.testing.assert_array_equal(clean.actions, np.repeat(one.clean.actions, V, axis=0))
+    # Every view sees the moment from its own camera.
+    states = clean.states.reshape(-1, V, clean.states.shape[1])
+    assert (np.abs(states[:, 0] - states[:, 1]).max(axis=1) > 1.0).mean() > 0.99
+
+
+def test_each_moment_keeps_its_single_view_capture_among_its_views(filmed):
+    """The one-view benchmark is the same draw: each of its captures is one of the moment's
+    views, with the same state and action, in every set and share."""
+    one, three = filmed
+    for a, b in ((one.clean, three.clean), (one.corrupted[0.32], three.corrupted[0.32]),
+                 (one.test, three.test)):
+        states = b.states.reshape(len(a), V, -1)
+        match = (np.abs(states - a.states[:, None]).max(axis=2) == 0).sum(axis=1)
+        assert (match == 1).all()
+
+
+def test_an_image_error_is_in_one_view_and_a_moment_error_in_all(filmed):
+    one, three = filmed
+    share = 0.32
+    labels, demos, clean = three.labels[share], three.corrupted[share], three.clean
+    kind = labels["kind"].to_numpy().reshape(-1, V)
+    bad = labels["misleading"].to_numpy().reshape(-1, V)
+    moment_kind = one.labels[share]["kind"].to_numpy()
+    actions = demos.actions.reshape(len(kind), V, -1)
+    clean_actions = clean.actions.reshape(len(kind), V, -1)
+    states_moved = np.abs(demos.states - clean.states).max(axis=1).reshape(-1, V) > 0
+    for name in ("glitch", "swap"):
+        rows = moment_kind == name
+        assert rows.sum() > 20
+        assert (bad[rows].sum(axis=1) == 1).all() and (kind[rows] == name).sum() == rows.sum()
+    glitch, swap, mirror = (moment_kind == k for k in ("glitch", "swap", "mirror"))
+    changed = np.abs(actions - clean_actions).max(axis=2) > 0
+    np.testing.assert_array_equal(changed[glitch], bad[glitch] == 1)
+    assert not changed[swap].any() and not states_moved[glitch].any()
+    np.testing.assert_array_equal(states_moved[swap], bad[swap] == 1)
+    assert (bad[mirror] == 1).all() and changed[mirror].all()
+    np.testing.assert_array_equal(actions[mirror][:, 0], actions[mirror][:, 2])
+    assert labels["misleading"].sum() == 3 * mirror.sum() + glitch.sum() + swap.sum()
+
+
+def test_views_must_be_a_whole_number_in_range():
+    for bad in (0, 2.5, 65):
+        with pytest.raises(DemoscrubError, match="views must be a whole number"):
+            generate_benchmark("iid", small=True, views=bad)
+    result = CliRunner().invoke(cli, ["benchmark", "nao-imitation", "--out", "x", "--views",
+                                       "0"])
+    assert result.exit_code == 2 and "--views" in result.output
+
+
+def tiny_views(disagree_row: int = 4):
+    """Four moments of three views; every view of a moment records one action except one."""
+    rng = np.random.default_rng(0)
+    actions = np.repeat(rng.normal(size=(4, 2)), V, axis=0)
+    actions[disagree_row] += [0.3, -0.4]
+    extra = pd.DataFrame({"frame": np.tile(np.repeat([0, 1], V), 2)})
+    return DemoSet(rng.normal(size=(12, 3)), actions, episodes=np.repeat([0, 1], 6), extra=extra)
+
+
+def test_a_view_disagreeing_with_its_moment_is_the_only_negative_by_its_distance():
+    demos = tiny_views()
+    scores, tolerance = agreement_scores(demos.actions, by_moment(demos))
+    assert tolerance == 0.0
+    np.testing.assert_allclose(scores[4], -(0.3**2 + 0.4**2) / 2)
+    assert (scores[np.arange(12) != 4] == 0).all()
+    assert (views(None, demos, demos).score == scores).all()
+
+
+def test_moments_need_an_episode_and_frame_shared_by_rows():
+    demos = tiny_views()
+    assert moments(DemoSet(demos.states, demos.actions, episodes=demos.episodes)) is None
+    single = DemoSet(demos.states, demos.actions, episodes=np.arange(12),
+                     extra=pd.DataFrame({"frame": np.zeros(12)}))
+    assert moments(single) is None
+    with pytest.raises(DemoscrubError, match="several camera views"):
+        views(None, single, single)
+    # The same frame in two episodes is two moments.
+    assert by_moment(demos).max() == 3
+
+
+def test_the_moment_median_ignores_one_wrong_view_of_three():
+    codes = np.repeat([0, 1], 3)
+    np.testing.assert_array_equal(moment_median(np.array([1.0, 1.0, 90.0, 2.0, 5.0, 3.0]), codes),
+                                  [1.0, 1.0, 1.0, 3.0, 3.0, 3.0])
+
+
+def test_cv_moment_is_the_smaller_of_the_row_and_its_moments_median_score():
+    train, ref, _ = make_sets(n_train=120, n_ref=60, bad_frac=0.1, seed=3)
+    frame = pd.DataFrame({"frame": np.arange(120) // 3 % 4})
+    train = DemoSet(train.states, train.actions, episodes=np.arange(120) // 12, extra=frame)
+    policy, _ = fit_policy(train, "linear")
+    got = cv_moment(policy, train, ref, seed=4)
+    held = held_out_losses(policy, train, ref, seed=4)
+    row = outlier_tolerance(held.losses[held.kept], train.action_dim) - held.losses
+    medians = np.repeat(np.median(held.losses.reshape(-1, 3), axis=1), 3)
+    tolerance = got.diagnostics["moment_tolerance"]
+    np.testing.assert_allclose(got.score, np.minimum(row, tolerance - medians))
+
+
+def test_lags_are_found_over_the_moments_as_over_single_views():
+    """Identical views of every frame: the lag scores of the moments, given to each view, are the
+    single-view scores."""
+    rng = np.random.default_rng(2)
+    t = np.arange(10)
+    predictions = np.sin(rng.uniform(0, 6, (30, 1, 4)) + 0.5 * t[None, :, None]).reshape(-1, 4)
+    actions = predictions + rng.normal(0, 0.05, predictions.shape)
+    episodes = np.repeat(np.arange(30), 10)
+    actions[53:57] = predictions[55:59]
+    single, shift = lag_scores(actions, predictions, episodes)
+    demos = DemoSet(np.zeros((900, 1)), np.repeat(actions, V, axis=0),
+                    episodes=np.repeat(episodes, V),
+                    extra=pd.DataFrame({"frame": np.repeat(np.tile(t, 30), V)}))
+    scores, shifts = frame_lags(demos, np.repeat(predictions, V, axis=0))
+    np.testing.assert_allclose(scores, np.repeat(single, V))
+    np.testing.assert_array_equal(shifts, np.repeat(shift, V))
+    assert (shifts[53 * V:57 * V] == 2).all()
+
+
+def test_auto_weighs_the_view_candidates_only_where_moments_have_views():
+    plain, ref, _ = make_sets(n_train=120, n_ref=60, seed=5)
+    policy, _ = fit_policy(plain, "linear")
+    names = set(candidate_scores(policy, plain, ref, AutoOptions(), 0, True))
+    assert not {"views", "views+cv", "cv-moment"} & names
+    frame = pd.DataFrame({"frame": np.arange(120) // 3 % 4})
+    viewed = DemoSet(plain.states, plain.actions, episodes=np.arange(120) // 12, extra=frame)
+    scores = candidate_scores(policy, viewed, ref, AutoOptions(), 0, True)
+    assert {"views", "views+cv", "cv-moment"} <= set(scores)
+    np.testing.assert_array_equal(scores["views+cv"],
+                                  np.minimum(scores["views"], scores["cv-residual"]))
