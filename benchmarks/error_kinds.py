@@ -55,6 +55,7 @@ def main() -> None:
     parser.add_argument("--no-mixed", action="store_true", help="skip the mixture of all kinds")
     parser.add_argument("--csv", help="also write the table to this CSV file")
     parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
+    parser.add_argument("--mixed-only", action="store_true", help="only the mixture of --kinds")
     args = parser.parse_args()
     start = time.perf_counter()
     table = error_kind_table(
@@ -68,6 +69,7 @@ def main() -> None:
         policy=args.policy,
         quiet=False,
         views=args.views,
+        alone=not args.mixed_only,
     )
     if args.csv:
         with atomic_path(args.csv) as tmp:

@@ -142,16 +142,17 @@ def error_kind_table(
     compared: Mapping[str, Sequence[str]] | None = None,
     quiet: bool = True,
     views: int = 1,
+    alone: bool = True,
 ) -> pd.DataFrame:
     """The study's table (module docstring): one row per regime, mixture, share, policy and
     detector. Each kind is run alone, and with ``mixed`` all of a regime's kinds together;
     ``compared`` adds other policies, each with its detectors, on the same sets; every moment is
-    seen by ``views`` cameras."""
+    seen by ``views`` cameras; ``alone=False`` runs only the mixture."""
     blocks = [(policy, tuple(detectors)), *((p, tuple(d)) for p, d in (compared or {}).items())]
     jobs = []
     for regime in regimes:
         available = [k for k in kinds if not (regime == "iid" and k == "lag")]
-        jobs += [(regime, check_errors((k,), regime)) for k in available]
+        jobs += [(regime, check_errors((k,), regime)) for k in available if alone]
         if mixed and len(available) > 1:
             jobs.append((regime, check_errors(tuple(available), regime)))
     rows = []
