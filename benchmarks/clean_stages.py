@@ -110,15 +110,23 @@ class StageClock:
         self.seconds: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
         self.results: dict[str, list] = defaultdict(list)
+        #: within[outer][inner]: seconds of stage ``inner`` spent inside stage ``outer``.
+        self.within: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+        self._active: list[str] = []
 
     @contextlib.contextmanager
     def stage(self, name: str):
         start = time.perf_counter()
+        self._active.append(name)
         try:
             yield
         finally:
-            self.seconds[name] += time.perf_counter() - start
+            self._active.pop()
+            elapsed = time.perf_counter() - start
+            self.seconds[name] += elapsed
             self.calls[name] += 1
+            for outer in self._active:
+                self.within[outer][name] += elapsed
 
     @contextlib.contextmanager
     def wrapping(self, targets: dict[str, tuple[object, str]]):
@@ -171,6 +179,7 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
         "detect/cv/refit": (crossval, "refit_rounds"),
         "detect/cv/folds": (crossval, "fit_all"),
         "detect/candidates": (select, "candidate_scores"),
+        "detect/forest": (select, "cv_forest"),
         "detect/residual": (select, "residual_scores"),
         "detect/pooled": (select, "episode_scores"),
         "detect/kinematic": (select, "kinematic_scores"),
@@ -183,6 +192,8 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
 
     s = clock.seconds
     refit = clock.results["detect/cv/refit"][0].history[0]
+    inside = clock.within["detect/forest"]
+    forest = {"refit": inside["detect/cv/refit"], "folds": inside["detect/cv/folds"]}
     d = outcome.scores.diagnostics
     rows = [
         ("read both CSVs (load_sets)", s["read"], f"{len(data):,} + {len(reference):,} rows"),
@@ -200,14 +211,20 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
         ("auto detector (detect)", s["detect"],
          f"chose {d.get('chosen')} at alpha {d.get('alpha')}, {d.get('n_removed_chosen')} rows; "
          f"its own total {d['seconds']['total']:.1f} s"),
-        ("  trimmed re-fit", s["detect/cv/refit"],
+        ("  policy's cross-validation", s["detect/cv"], "the two rows below"),
+        ("    trimmed re-fit", s["detect/cv/refit"] - forest["refit"],
          f"{refit['refit_iterations']} L-BFGS iterations"),
-        ("  fold fits", s["detect/cv/folds"],
+        ("    fold fits", s["detect/cv/folds"] - forest["folds"],
          f"{crossval.DEFAULT_FOLDS} fits, {default_workers(crossval.DEFAULT_FOLDS)} at once"),
+        ("  cv-forest", s["detect/forest"],
+         f"forest fit {s['detect/forest'] - forest['refit'] - forest['folds']:.1f} s, its "
+         f"trimmed re-fit {forest['refit']:.1f} s, {crossval.DEFAULT_FOLDS} fold forests "
+         f"{forest['folds']:.1f} s"),
         ("  kinematic scores", s["detect/kinematic"], "policy-free"),
         ("  residual and pooled scores", s["detect/residual"] + s["detect/pooled"], ""),
-        ("  candidates' rest", s["detect/candidates"] - s["detect/cv"] - s["detect/kinematic"]
-         - s["detect/residual"] - s["detect/pooled"], "tolerances, minima"),
+        ("  candidates' rest", s["detect/candidates"] - s["detect/cv"] - s["detect/forest"]
+         - s["detect/kinematic"] - s["detect/residual"] - s["detect/pooled"],
+         "tolerances, minima, lags"),
         ("  proposals' re-fits", s["detect/proposals"],
          f"{d['refits']} re-fits, {default_workers(d['refits'])} at once"),
         ("  split, choice", s["detect"] - s["detect/candidates"] - s["detect/proposals"], ""),
