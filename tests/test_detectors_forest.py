@@ -36,3 +36,29 @@ def test_garbage_episodes_the_mlp_memorises_rank_lowest():
     lowest = np.argsort(scores.score, kind="stable")[: garbage.sum()]
     assert garbage[lowest].all()
     assert garbage[algorithm1(scores.score, 0.10).removed].sum() == garbage.sum()
+
+
+def test_above_the_bound_each_tree_grows_on_a_capped_bootstrap_sample(monkeypatch):
+    """Past MAX_TREE_ROWS the forest's trees see that many rows each, in the forest itself and
+    in every re-fit of its cross-validation; below it the forest is the policy's."""
+    from demoscrub.detectors import forest as module
+    from demoscrub.policies.estimators import EstimatorModel
+
+    train, ref, _ = make_sets(n_train=160, bad_frac=0.1, seed=2)
+    mlp, _ = fit_policy(train, "mlp", seed=0)
+    grown = []
+    original = EstimatorModel.make_estimator
+
+    def recording(self):
+        estimator = original(self)
+        grown.append(estimator.get_params()["max_samples"])
+        return estimator
+
+    monkeypatch.setattr(EstimatorModel, "make_estimator", recording)
+    assert detect("cv-forest", mlp, train, ref).diagnostics["max_samples"] is None
+    assert set(grown) == {None}
+    monkeypatch.setattr(module, "MAX_TREE_ROWS", 40)
+    grown.clear()
+    scores = detect("cv-forest", mlp, train, ref)
+    assert scores.diagnostics["max_samples"] == 40 / 160
+    assert len(grown) >= 7 and set(grown) == {40 / 160}

@@ -9,7 +9,10 @@ forgets a fold completely when it is refitted without it. Its cross-validated re
 (:func:`~demoscrub.detectors.crossval.cv_residual`: the trimmed re-fit with the reference set,
 folds of whole episodes, tau_cv - L(z_n, forest_{-fold(n)})) ranks the demonstrations by how far
 they are from what the rest of the data, and the teacher, say; the user's policy plays no part.
-Signed like influence; r and alpha as for ``cv-residual``.
+Signed like influence; r and alpha as for ``cv-residual``. Above :data:`MAX_TREE_ROWS` training
+demonstrations each tree is grown on a bootstrap sample of that many rows (scikit-learn's
+``max_samples``), which bounds the cost of the forest's fits; below it the forest is the
+``forest`` policy's.
 """
 
 from __future__ import annotations
@@ -24,6 +27,17 @@ from demoscrub.policies.io import TrainedPolicy
 
 #: The stand-in policy: a forest of the ``forest`` policy's defaults.
 STAND_IN = "forest"
+#: The most rows one tree is grown on: on 7,200 training demonstrations the forest's
+#: cross-validation took 72 s with one worker (benchmarks/README.md), and a tree's cost grows
+#: faster than its rows.
+MAX_TREE_ROWS = 20_000
+
+
+def bounded(n: int) -> dict:
+    """The forest's extra parameters for ``n`` training demonstrations: each tree's bootstrap
+    sample capped at :data:`MAX_TREE_ROWS` rows (as a share, so that the folds' smaller sets
+    keep it valid)."""
+    return {"max_samples": MAX_TREE_ROWS / n} if n > MAX_TREE_ROWS else {}
 
 
 def cv_forest(
@@ -39,8 +53,10 @@ def cv_forest(
     ``policy`` is not used."""
     start = time.perf_counter()
     reference = train.check_compatible(reference)
-    forest, _ = fit_policy(train, STAND_IN, seed=seed)
+    extra = bounded(len(train))
+    forest, _ = fit_policy(train, STAND_IN, seed=seed, **extra)
     scores = cv_residual(forest, train, reference, options, seed=seed, quiet=quiet)
     scores.diagnostics["stand_in"] = STAND_IN
+    scores.diagnostics["max_samples"] = extra.get("max_samples")
     scores.diagnostics["seconds"] = {"total": time.perf_counter() - start}
     return scores
