@@ -85,7 +85,7 @@ def test_unknown_policy_or_detector_is_a_user_error(tmp_path, option, value):
 
 #: The columns of demoscrub.experiments.error_kinds.error_kind_table for one kind alone.
 ERROR_KIND_COLUMNS = [
-    "regime", "errors", "share", "policy", "detector", "auto", "alpha", "auroc",
+    "regime", "errors", "share", "views", "policy", "detector", "auto", "alpha", "auroc",
     "auroc_length_controlled", "average_precision", "n_misleading", "n_removed", "precision",
     "recall", "pcr_before", "pcr_after", "pcr_oracle", "gap_recovered", "seconds", "derive_seconds",
 ]
