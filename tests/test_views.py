@@ -127,6 +127,10 @@ def test_moments_need_an_episode_and_frame_shared_by_rows():
         views(None, single, single)
     # The same frame in two episodes is two moments.
     assert by_moment(demos).max() == 3
+    # Rows without a frame are no views of one moment, whatever their episode.
+    gaps = demos.extra.assign(frame=[0, 0, 0, None, None, None, 0, np.nan, 0, 1, 1, 1])
+    codes = by_moment(DemoSet(demos.states, demos.actions, episodes=demos.episodes, extra=gaps))
+    np.testing.assert_array_equal(codes, [0, 0, 0, 1, 2, 3, 4, 5, 4, 6, 6, 6])
 
 
 def test_the_moment_median_ignores_one_wrong_view_of_three():

@@ -53,13 +53,19 @@ class ViewsOptions:
 
 
 def moments(demos: DemoSet) -> np.ndarray | None:
-    """Codes [N] of every row's moment (its episode and ``frame``), numbered in order of first
-    appearance; None without episodes or a ``frame`` column, or when no moment has two rows."""
+    """Codes [N] of every row's moment (its episode and ``frame``; a row without a frame is a
+    moment of its own), numbered in order of first appearance; None without episodes or a
+    ``frame`` column, or when no moment has two rows."""
     extra = demos.extra
     if demos.episodes is None or extra is None or FRAME_COLUMN not in extra.columns:
         return None
-    keys = pd.MultiIndex.from_arrays([pd.Index(demos.episodes), pd.Index(extra[FRAME_COLUMN])])
+    frame = extra[FRAME_COLUMN].reset_index(drop=True)
+    keys = pd.MultiIndex.from_arrays([pd.Index(demos.episodes), pd.Index(frame)])
     codes, _ = pd.factorize(keys)
+    missing = frame.isna().to_numpy()
+    if missing.any():  # a row without a frame is a moment of its own
+        codes[missing] = codes.max() + 1 + np.arange(missing.sum())
+        codes, _ = pd.factorize(codes)
     if (np.bincount(codes) < 2).all():
         return None
     return codes
