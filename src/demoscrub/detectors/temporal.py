@@ -37,7 +37,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
 from demoscrub.detectors.pooled import MAD_TO_STD
 from demoscrub.detectors.residual import OUTLIER_QUANTILE
-from demoscrub.detectors.views import moment_median, moments
+from demoscrub.detectors.views import moments, per_moment
 from demoscrub.errors import DemoscrubError
 from demoscrub.policies.io import TrainedPolicy
 
@@ -138,10 +138,10 @@ def frame_lags(
     if codes is None:
         return lag_scores(demos.actions, predictions, demos.episodes, max_shift, window)
     _, first = np.unique(codes, return_index=True)
-    actions = moment_median(demos.actions, codes)[first]
-    mean = pd.DataFrame(predictions).groupby(codes).mean().to_numpy()
-    scores, shifts = lag_scores(actions, mean, np.asarray(demos.episodes)[first], max_shift,
-                                window)
+    scores, shifts = lag_scores(
+        per_moment(demos.actions, codes), per_moment(predictions, codes, "mean"),
+        np.asarray(demos.episodes)[first], max_shift, window,
+    )
     return scores[codes], shifts[codes]
 
 

@@ -81,10 +81,15 @@ def _require(demos: DemoSet, name: str) -> np.ndarray:
     return codes
 
 
+def per_moment(values: np.ndarray, codes: np.ndarray, statistic: str = "median") -> np.ndarray:
+    """The ``statistic`` (a pandas group-by reduction) of ``values`` [N, k] over each moment's
+    views, per column: [moments, k], moments in code order."""
+    return pd.DataFrame(values).groupby(codes).agg(statistic).to_numpy()
+
+
 def moment_median(values: np.ndarray, codes: np.ndarray) -> np.ndarray:
     """Every row's moment's median of ``values`` [N] or [N, k], per column."""
-    frame = pd.DataFrame(np.asarray(values).reshape(len(codes), -1))
-    medians = frame.groupby(codes).median().to_numpy()
+    medians = per_moment(np.asarray(values).reshape(len(codes), -1), codes)
     return medians[codes].reshape(np.shape(values))
 
 
