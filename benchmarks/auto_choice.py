@@ -12,7 +12,7 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
 - ``best``: the lowest validation loss.
 
 Every rule is applied to the proposals of each candidate set of ``--subsets`` (``default``: the
-default candidates; ``-cv-forest``: without the forest's ``cv-forest``, the default until session
+default candidates; ``no-cv-forest``: without the forest's ``cv-forest``, the default until session
 8; ``all``: and ``cv-forest+cv``), so one run compares the candidate sets on the same re-fits.
 
 Test data is only read to judge; no rule sees it. Writes the per-proposal rows with ``--csv``.
@@ -52,7 +52,7 @@ from demoscrub.policies.io import TrainedPolicy
 RULES = ("one-se", "z2", "gated", "best")
 SUBSETS = {
     "default": DEFAULT_CANDIDATES,
-    "-cv-forest": tuple(c for c in DEFAULT_CANDIDATES if c != "cv-forest"),
+    "no-cv-forest": tuple(c for c in DEFAULT_CANDIDATES if c != "cv-forest"),
     "all": CANDIDATES,
 }
 

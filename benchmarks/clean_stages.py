@@ -1,7 +1,8 @@
 """Where `demoscrub clean` spends its time, stage by stage, and what makes the derivation faster.
 
     .venv/bin/python benchmarks/clean_stages.py [--threads 1] [--repeat 2] [--recipes NAME,...]
-        [--scores cv-residual,auto] [--parts stages,command,recipes,polish,threads,refits,workers]
+        [--scores cv-residual,auto]
+        [--parts stages,command,recipes,polish,threads,refits,workers,forest]
 
 The set: the generated key-joint benchmark (``sessions`` regime, glitches, 8 % misleading). Its
 7,200 training demonstrations of seed 0, then the first 2,800 of seed 1 (350 whole episodes of 8
@@ -30,6 +31,9 @@ as CSV, as a user would give them.
 7. ``auto`` with its re-fits (the folds' and the proposals') one at a time and as many at once as
    :func:`demoscrub.fits.default_workers` runs by default, on the same theta_hat; the scores
    must be equal.
+8. ``cv-forest`` with the forest and its trimmed re-fit grown on one thread and on ``--threads``
+   (scikit-learn's ``n_jobs``, which the estimator policies take from torch's threads); the
+   scores must be equal.
 
 One machine's load changes during a run: the load average is printed beside every figure, and
 only ratios measured in one run mean anything.
@@ -578,6 +582,31 @@ def run_workers(train: DemoSet, reference: DemoSet, seed: int) -> None:
           "are equal", flush=True)
 
 
+def run_forest(train: DemoSet, reference: DemoSet, repeat: int, threads: int, seed: int) -> None:
+    """Part 8: ``cv-forest`` with its serial forest fits (the forest, its trimmed re-fit) on one
+    thread and on ``threads``, interleaved; the fold forests run side by side either way, and
+    the scores must be equal."""
+    policy, _ = fit.fit_policy(train, POLICY, seed=seed, **fit.derivation_for(False))
+    counts = (1, threads)
+    times: dict[int, list[float]] = defaultdict(list)
+    scores = {}
+    print(f"\ncv-forest with its serial forest fits on {' and '.join(map(str, counts))} "
+          f"thread(s), {repeat} interleaved round(s):", flush=True)
+    for _ in range(repeat):
+        for count in counts:
+            before = load()
+            with _threads(count):
+                start = time.perf_counter()
+                result = detect("cv-forest", policy, train, reference, seed=seed)
+                times[count].append(time.perf_counter() - start)
+            scores[count] = result.score
+            print(f"  {count} thread(s): {times[count][-1]:.1f} s, load {before}", flush=True)
+    assert np.array_equal(scores[1], scores[threads]), "cv-forest depends on the threads"
+    one, many = (np.median(times[c]) for c in counts)
+    print(f"{threads} threads take {many / one:.2f}x the time of 1 (medians {many:.1f} s, "
+          f"{one:.1f} s); the scores are equal", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
@@ -589,9 +618,9 @@ def main() -> None:
                         help="comma-separated, the first the others are compared with; of "
                         f"{', '.join(RECIPES)}")
     parser.add_argument("--parts",
-                        default="stages,command,recipes,polish,threads,refits,workers",
+                        default="stages,command,recipes,polish,threads,refits,workers,forest",
                         help="which of stages, command, recipes, polish, threads, refits, "
-                        "workers to run")
+                        "workers, forest to run")
     parser.add_argument("--thread-iterations", type=int, default=200,
                         help="threads: L-BFGS iterations of each timing")
     parser.add_argument("--scores", default="cv-residual",
@@ -635,6 +664,9 @@ def main() -> None:
         if "workers" in parts:
             sets = load_sets(train_csv, ref_csv)
             run_workers(sets.train, sets.reference, args.seed)
+        if "forest" in parts:
+            sets = load_sets(train_csv, ref_csv)
+            run_forest(sets.train, sets.reference, args.repeat, args.threads, args.seed)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 from conftest import make_sets
 from sklearn.ensemble import GradientBoostingRegressor
@@ -21,7 +22,7 @@ from demoscrub.errors import DemoscrubError
 from demoscrub.metrics import action_mse
 from demoscrub.nao.keypoints import STATE_NAMES
 from demoscrub.nao.limits import PAPER_LIMITS
-from demoscrub.policies.estimators import EstimatorModel, fit_estimator
+from demoscrub.policies.estimators import EstimatorModel, fit_estimator, resolve_class
 from demoscrub.policies.fit import fit_policy
 from demoscrub.policies.io import load_policy, save_policy
 from demoscrub.policies.nao_imitation import ACTION_NAMES
@@ -115,6 +116,35 @@ def test_every_random_choice_takes_the_seed():
     other = fit_policy(train, "forest", seed=1)[0].predict(ref.states)
     np.testing.assert_array_equal(first, again)
     assert not np.allclose(first, other)
+
+
+@pytest.mark.parametrize("name", ["forest", "knn"])
+def test_an_estimator_fits_on_torchs_threads_and_gives_the_same_policy_on_any_number(
+    name, monkeypatch
+):
+    train, ref, _ = make_sets(n_train=200, n_ref=20, seed=8)
+    cls = resolve_class(name)
+    fitted_on, original = [], cls.fit
+
+    def fit(self, *args, **kwargs):
+        fitted_on.append(self.n_jobs)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(cls, "fit", fit)
+    before = torch.get_num_threads()
+    predicted = {}
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            model, _ = fit_estimator(name, train.states, train.actions, {}, seed=3)
+            assert "n_jobs" not in model.config()["params"]  # a saved policy names no threads
+            predicted[threads] = model.predict(ref.states)
+    finally:
+        torch.set_num_threads(before)
+    assert fitted_on == [1, 2]
+    np.testing.assert_array_equal(predicted[1], predicted[2])  # bit for bit
+    given, _ = fit_estimator(name, train.states, train.actions, {"n_jobs": 3}, seed=3)
+    assert fitted_on[-1] == 3 and given.estimator_.n_jobs == 3
 
 
 def nao_set(n: int, seed: int) -> DemoSet:

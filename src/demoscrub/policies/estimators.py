@@ -8,7 +8,11 @@ distances and GP length scales do not depend on the columns' units; on the Nao i
 it reads the shoulder-normalised key joints of the ``nao-imitation`` policy instead
 (``features="nao-keypoints"``). An estimator without several outputs of its own (gradient
 boosting) predicts the actions through ``MultiOutputRegressor``, one fit per action. Every random
-choice takes the policy's seed as ``random_state``.
+choice takes the policy's seed as ``random_state``. An estimator with an ``n_jobs`` parameter
+that was not given one is fitted on as many threads as torch runs (one inside the detectors'
+parallel re-fits, :mod:`demoscrub.fits`) and predicts on one: scikit-learn's forests and
+neighbours grow the same model on any number, and one thread sums a forest's trees in a fixed
+order.
 
 There is no gradient: the detectors that need only fit and predict work with these models
 (:func:`demoscrub.policies.fit.refit_model`), the paper's influence does not.
@@ -229,6 +233,8 @@ class EstimatorModel:
         params = {**(kind.defaults() if kind else {}), **self.params}
         if (known is None or "random_state" in known) and "random_state" not in params:
             params["random_state"] = self.seed
+        if known is not None and "n_jobs" in known and "n_jobs" not in params:
+            params["n_jobs"] = torch.get_num_threads()
         try:
             estimator = self.cls(**params)
         except (TypeError, ValueError) as exc:
@@ -261,6 +267,8 @@ class EstimatorModel:
             estimator.fit((x - self.state_mean_) / self.state_scale_, target)
         except (TypeError, ValueError) as exc:
             raise DemoscrubError(f"--policy {self.name}: fit failed: {_first_line(exc)}") from exc
+        if "n_jobs" not in self.params:
+            _predict_serially(estimator)
         self.estimator_ = estimator
         return self
 
@@ -302,6 +310,14 @@ class EstimatorModel:
 def nao_layout(state_names, action_names) -> bool:
     """Whether the columns are the Nao imitation layout (key joints in, 8 angles out, in order)."""
     return tuple(state_names) == STATE_NAMES and tuple(action_names) == ACTION_NAMES
+
+
+def _predict_serially(estimator) -> None:
+    """One thread for the threads :meth:`EstimatorModel.make_estimator` gave ``estimator``: a
+    forest's threads add their trees' predictions in whatever order they finish, which changes
+    the last bits of the sum from one run to the next."""
+    names = [k for k in estimator.get_params(deep=True) if k.split("__")[-1] == "n_jobs"]
+    estimator.set_params(**{k: 1 for k in names})
 
 
 def fit_estimator(
