@@ -5,7 +5,10 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
 
 - ``one-se``: the fewest removals within one standard error of the best validation loss (the
   rule `auto` used through session 5);
-- ``z2``: the same, among the removals that beat removing nothing by two standard errors;
+- ``confirmed``: ``one-se`` on one half of the validation episodes, standing only if it lowers
+  the other half's loss against removing nothing; the median by size of the choices of both
+  halves of five seeded halvings (``select.choose_confirmed``);
+- ``z2``: ``one-se`` among the removals that beat removing nothing by two standard errors;
 - ``gated``: the same, among the removals that beat removing nothing by more than the one-sided
   Bonferroni bound z(0.05 / K) standard errors, K the number of removals proposed (none beating
   it: remove nothing);
@@ -38,6 +41,7 @@ from demoscrub.detectors.select import (
     AutoOptions,
     candidate_scores,
     choose,
+    choose_confirmed,
     choose_gated,
     propose,
     split_reference,
@@ -49,7 +53,7 @@ from demoscrub.metrics import gap_recovered, pcr
 from demoscrub.policies.fit import derivation_for, fit_policy, policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
 
-RULES = ("one-se", "z2", "gated", "best")
+RULES = ("one-se", "confirmed", "z2", "gated", "best")
 SUBSETS = {
     "default": DEFAULT_CANDIDATES,
     "no-cv-forest": tuple(c for c in DEFAULT_CANDIDATES if c != "cv-forest"),
@@ -63,10 +67,11 @@ def restricted(proposals, names):
             if key == () or any(name in names for name, _ in pairs)]
 
 
-def picks_of(losses, removed, clusters):
+def picks_of(losses, removed, clusters, seed=0):
     """What each rule picks from ``losses``."""
     return {
         "one-se": choose(losses, removed, clusters),
+        "confirmed": choose_confirmed(losses, removed, clusters, seed=seed),
         "z2": choose_gated(losses, removed, clusters, bound=2.0),
         "gated": choose_gated(losses, removed, clusters),
         "best": min(losses, key=lambda k: losses[k].mean()),
@@ -130,7 +135,7 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     picks = {}
     for subset in subsets:
         keys = restricted(proposals, SUBSETS[subset])
-        chosen_by = picks_of({k: losses[k] for k in keys}, removed, clusters)
+        chosen_by = picks_of({k: losses[k] for k in keys}, removed, clusters, seed)
         picks |= {(subset, rule): key for rule, key in chosen_by.items()}
     derived = {}
 

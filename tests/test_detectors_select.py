@@ -12,6 +12,7 @@ from demoscrub.detectors.select import (
     auto,
     candidate_scores,
     choose,
+    choose_confirmed,
     choose_gated,
     significance_bound,
     split_reference,
@@ -173,6 +174,49 @@ def test_the_bound_grows_with_the_number_of_removals_proposed():
     bounds = [significance_bound(k) for k in (1, 5, 20)]
     assert bounds == sorted(bounds) and np.isclose(bounds[2], 2.8070338, atol=1e-6)
 
+
+
+def null_and_true_gains(rng, gain: float, episodes: int = 40, rows: int = 5):
+    """Validation losses of 15 proposals whose effect is episode-level noise; the fourth also
+    lowers every loss by ``gain``."""
+    clusters = np.repeat(np.arange(episodes), rows)
+    none = rng.gamma(2.0, 1.0, size=episodes * rows)
+    losses, removed = {(): none}, {(): 0}
+    for p in range(15):
+        noise = rng.normal(0, 0.15, episodes)[clusters] + rng.normal(0, 0.05, len(none))
+        losses[(p,)] = none + noise - (gain if p == 3 else 0.0)
+        removed[(p,)] = 10 * (p + 1)
+    return losses, removed, clusters
+
+
+def test_a_confirmed_choice_resists_the_luck_of_the_best_of_many_and_keeps_a_real_gain():
+    rng = np.random.default_rng(0)
+    chance = {"one-se": 0, "confirmed": 0}
+    for draw in range(100):
+        losses, removed, clusters = null_and_true_gains(rng, 0.0)
+        chance["one-se"] += choose(losses, removed, clusters) != ()
+        chance["confirmed"] += choose_confirmed(losses, removed, clusters, seed=draw) != ()
+    # With nothing to gain, the best of 15 noisy removals beats removing nothing by more than
+    # one error in most draws; confirmed on the other half, at most half as often.
+    assert chance["one-se"] >= 80 and chance["confirmed"] <= chance["one-se"] / 2
+    found = sum(
+        choose_confirmed(*null_and_true_gains(rng, 0.2), seed=draw) == (3,) for draw in range(50)
+    )
+    assert found == 50
+
+
+def test_a_confirmed_choice_is_one_of_the_proposals_and_takes_the_seed():
+    losses, removed, clusters = null_and_true_gains(np.random.default_rng(1), 0.0)
+    picks = {choose_confirmed(losses, removed, clusters, seed=s) for s in range(20)}
+    assert picks <= set(losses) and len(picks) > 1
+    again = choose_confirmed(losses, removed, clusters, seed=3)
+    assert again == choose_confirmed(losses, removed, clusters, seed=3)
+    # A gain that no other half can see (one episode's rows only) never stands.
+    one = {(): losses[()], (0,): losses[()] - 5.0 * (clusters == 0)}
+    assert choose_confirmed(one, {(): 0, (0,): 1}, clusters) == ()
+    # Without clusters the halves are of rows, and a uniform gain stands.
+    uniform = {(): losses[()], (0,): losses[()] - 0.5}
+    assert choose_confirmed(uniform, {(): 0, (0,): 1}) == (0,)
 
 
 def test_the_forest_candidates_are_the_forest_cross_validation_against_the_anchor_part():

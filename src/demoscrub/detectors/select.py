@@ -255,6 +255,45 @@ def choose(
     return min(within, key=lambda key: (removed[key], losses[key].mean()))
 
 
+def half_splits(units: np.ndarray, splits: int, seed: int) -> list[np.ndarray]:
+    """``splits`` seeded random halvings of the validation rows, by whole ``units`` (episodes,
+    or rows): masks of the first half, each the same size up to one unit."""
+    _, index = np.unique(units, return_inverse=True)
+    g = index.max() + 1
+    rng = np.random.default_rng(seed)
+    return [np.isin(index, rng.permutation(g)[: g // 2]) for _ in range(splits)]
+
+
+def choose_confirmed(
+    losses: dict[tuple, np.ndarray],
+    removed: dict[tuple, int],
+    clusters: np.ndarray | None = None,
+    *,
+    splits: int = 5,
+    seed: int = 0,
+) -> tuple:
+    """:func:`choose` on one half of the validation rows, confirmed on the other: a removal chosen
+    on one half stands only if it lowers the other half's mean loss against removing nothing
+    (the key ``()``), else that half chooses nothing. Both halves of ``splits`` seeded halvings
+    (by cluster when given) choose; the result is the median of the 2 x ``splits`` choices
+    ordered by rows removed (the lower one of the middle two). The best of many proposals on the
+    same rows looks better than it is; a half it was not chosen on does not share that luck."""
+    n = len(losses[()])
+    units = clusters if clusters is not None else np.arange(n)
+    if len(np.unique(units)) < 4:
+        return choose(losses, removed, clusters)
+    picks = []
+    for first in half_splits(units, splits, seed):
+        for part in (first, ~first):
+            sub = None if clusters is None else clusters[part]
+            key = choose({k: v[part] for k, v in losses.items()}, removed, sub)
+            if key != () and (losses[()][~part] - losses[key][~part]).mean() <= 0:
+                key = ()
+            picks.append(key)
+    picks.sort(key=lambda key: (removed[key], losses[key].mean()))
+    return picks[(len(picks) - 1) // 2]
+
+
 def significance_bound(proposals: int, level: float = 0.05) -> float:
     """The one-sided Bonferroni bound in standard errors: a gain beyond it from any of
     ``proposals`` removals happens by chance with probability at most ``level``."""
