@@ -15,8 +15,8 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
 - ``best``: the lowest validation loss.
 
 Every rule is applied to the proposals of each candidate set of ``--subsets`` (``default``: the
-default candidates; ``no-cv-forest``: without the forest's ``cv-forest``, the default until session
-8; ``all``: and ``cv-forest+cv``), so one run compares the candidate sets on the same re-fits.
+default candidates; ``with-cv-forest``: and the forest's ``cv-forest``, a default in session 8;
+``all``: and ``cv-forest+cv``), so one run compares the candidate sets on the same re-fits.
 
 Test data is only read to judge; no rule sees it. Writes the per-proposal rows with ``--csv``.
 
@@ -56,7 +56,7 @@ from demoscrub.policies.io import TrainedPolicy
 RULES = ("one-se", "confirmed", "z2", "gated", "best")
 SUBSETS = {
     "default": DEFAULT_CANDIDATES,
-    "no-cv-forest": tuple(c for c in DEFAULT_CANDIDATES if c != "cv-forest"),
+    "with-cv-forest": (*DEFAULT_CANDIDATES, "cv-forest"),
     "all": CANDIDATES,
 }
 
@@ -89,10 +89,10 @@ def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
 
 
 def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
-              retrain=False, subsets=("default",), views=1):
+              retrain=False, subsets=("default",), views=1, small=True):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
-    bench = bench or generate_benchmark(regime, small=True, seed=seed, errors=errors, views=views)
+    bench = bench or generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
     train = bench.clean if share == 0 else bench.corrupted[share]
     misleading = (np.zeros(len(train), bool) if share == 0
                   else bench.labels[share]["misleading"].to_numpy() == 1)
@@ -195,9 +195,11 @@ def main() -> None:
     parser.add_argument("--subsets", nargs="+", default=["default"], choices=list(SUBSETS),
                         help="the candidate sets the rules choose among")
     parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
+    parser.add_argument("--full", action="store_true",
+                        help="the paper-sized sets (7,200 training demonstrations), not the small")
     args = parser.parse_args()
     extra = {"refit_iter": args.refit_iter, "retrain": args.retrain,
-             "subsets": tuple(args.subsets), "views": args.views}
+             "subsets": tuple(args.subsets), "views": args.views, "small": not args.full}
     start = time.perf_counter()
     rows, chosen, evidence = [], [], []
     for regime in args.regimes:
@@ -212,8 +214,8 @@ def main() -> None:
                 f"{choice(x)} {x['n_removed']}" for x in c), flush=True)
         for errors in jobs:
             errors = check_errors(errors, regime)
-            bench = generate_benchmark(regime, small=True, seed=args.seed, errors=errors,
-                                       views=args.views)
+            bench = generate_benchmark(regime, small=not args.full, seed=args.seed,
+                                       errors=errors, views=args.views)
             for share in args.shares:
                 r, c = study_set(regime, errors, share, args.seed, args.policy, bench, evidence,
                                  **extra)

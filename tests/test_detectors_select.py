@@ -237,5 +237,4 @@ def test_the_forest_candidates_are_the_forest_cross_validation_against_the_ancho
     shares = np.minimum(forest.score / forest.diagnostics["tolerance"],
                         row.score / row.diagnostics["tolerance"])
     np.testing.assert_allclose(scores["cv-forest+cv"], shares, rtol=1e-12)
-    assert "cv-forest" in AutoOptions().candidates
-    assert "cv-forest+cv" not in AutoOptions().candidates  # asked for, not a default
+    assert not {"cv-forest", "cv-forest+cv"} & set(AutoOptions().candidates)  # asked for

@@ -13,9 +13,9 @@ nothing fitted to any benchmark:
    and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance;
    with episodes of several frames the lag detector ``temporal``
    (:mod:`demoscrub.detectors.temporal`) and ``temporal+cv`` likewise; with several camera views
-   of a moment ``views``, ``views+cv`` and ``cv-moment`` (:mod:`demoscrub.detectors.views`); and
-   the policy-free ``cv-forest`` (:mod:`demoscrub.detectors.forest`), a random forest's own
-   cross-validation against the same anchor part.
+   of a moment ``views``, ``views+cv`` and ``cv-moment`` (:mod:`demoscrub.detectors.views`);
+   on request the policy-free ``cv-forest`` (:mod:`demoscrub.detectors.forest`), a random
+   forest's own cross-validation against the same anchor part.
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
@@ -63,12 +63,16 @@ from demoscrub.progress import progress_bar
 
 DEFAULT_CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv", "temporal", "temporal+cv", "views", "views+cv", "cv-moment", "cv-forest",
+    "kinematic+cv", "temporal", "temporal+cv", "views", "views+cv", "cv-moment",
 )
-#: Every candidate ``auto`` can weigh; ``cv-forest+cv`` (the smaller share of the forest's and the
-#: policy's tolerance) only when asked for: on the benchmark's clean ``sessions`` sets it removed
-#: up to 72 of 720 rows (benchmarks/README.md, "How auto chooses").
-CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest+cv")
+#: Every candidate ``auto`` can weigh. The forest's two only when asked for: with ``cv-forest``
+#: among the defaults, `auto` removed 223 of 720 rows where 145 were misleading (precision 0.43,
+#: against 167 and 0.53 without it) and 18 % of clean sets (12 % without) on the benchmark's
+#: real-motion ``mocap`` sets, whose frames recur under many cameras as real multi-camera
+#: recordings' do; ``cv-forest+cv`` (the smaller share of the forest's and the policy's
+#: tolerance) removed up to 72 of 720 rows from clean ``sessions`` sets (benchmarks/README.md,
+#: "How auto chooses").
+CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
