@@ -89,7 +89,7 @@ def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
 
 
 def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
-              retrain=False, subsets=("default",), views=1, small=True):
+              retrain=False, subsets=("default",), views=1, small=True, alphas=None):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
     bench = bench or generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
@@ -99,7 +99,8 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     names = sorted({name for subset in subsets for name in SUBSETS[subset]},
                    key=CANDIDATES.index)
     options = AutoOptions(candidates=tuple(names),
-                          **({} if refit_iter is None else {"refit_max_iter": refit_iter}))
+                          **({} if refit_iter is None else {"refit_max_iter": refit_iter}),
+                          **({} if alphas is None else {"alphas": tuple(alphas)}))
     start = time.perf_counter()
     base, _ = fit_policy(train, policy_name, seed=seed, **derivation_for(False))
     anchor, validation = split_reference(bench.reference, options.validation_share, seed)
@@ -195,11 +196,14 @@ def main() -> None:
     parser.add_argument("--subsets", nargs="+", default=["default"], choices=list(SUBSETS),
                         help="the candidate sets the rules choose among")
     parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
+    parser.add_argument("--alphas", nargs="+", type=float,
+                        help="Algorithm 1's alphas each candidate proposes at (default auto's)")
     parser.add_argument("--full", action="store_true",
                         help="the paper-sized sets (7,200 training demonstrations), not the small")
     args = parser.parse_args()
     extra = {"refit_iter": args.refit_iter, "retrain": args.retrain,
-             "subsets": tuple(args.subsets), "views": args.views, "small": not args.full}
+             "subsets": tuple(args.subsets), "views": args.views, "small": not args.full,
+             "alphas": args.alphas}
     start = time.perf_counter()
     rows, chosen, evidence = [], [], []
     for regime in args.regimes:
