@@ -27,6 +27,10 @@ nothing fitted to any benchmark:
    of one episode err together, and on the benchmark's small clean ``sessions`` set (seed 0) a
    re-fit without 2 random demonstrations moved the validation loss by 1-3 row-level standard
    errors.
+
+:func:`choose_gated` and :func:`choose_confirmed` are stricter rules, judged against this one by
+``benchmarks/auto_choice.py`` and not taken: they keep clean sets cleaner and give up part of the
+policy's gain where errors are present (benchmarks/README.md, "How `auto` chooses").
 """
 
 from __future__ import annotations
