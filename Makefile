@@ -75,8 +75,10 @@ clean-venv:
 # The peer libraries (pyDVL, Captum, Kronfluence, ...) live in their own virtualenv so their pins
 # never reach the product's dependencies.
 PEERS := .venv-peers
+# The quick table by default; `make bench-peers PEERS_ARGS=--full` runs every method at 20x.
+PEERS_ARGS ?=
 bench-peers:
 	test -x $(PEERS)/bin/python || $(PYTHON) -m venv $(PEERS)
 	$(PEERS)/bin/pip install --quiet torch==2.13.0 $(TORCH_FROM)
 	$(PEERS)/bin/pip install --quiet -e . -r benchmarks/requirements-peers.txt
-	$(PEERS)/bin/python benchmarks/peers.py
+	$(PEERS)/bin/python benchmarks/peers.py $(PEERS_ARGS)

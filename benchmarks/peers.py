@@ -1,8 +1,14 @@
 """demoscrub side by side with the influence libraries: same policy, data and quantity.
 
     make bench-peers            (creates .venv-peers with benchmarks/requirements-peers.txt;
-                                 N = 7200, the ConvNet and the 103k MLP)
-    .venv-peers/bin/python benchmarks/peers.py [--sizes 7200,100000] [--policies convnet,mlp]
+                                 N = 7200, the ConvNet and the 103k MLP; the quick set of methods)
+    make bench-peers PEERS_ARGS=--full   (every method, each stopped at 20x demoscrub's time)
+    .venv-peers/bin/python benchmarks/peers.py [--full] [--sizes 7200,100000] [--policies ...]
+
+By default only the methods that answer the question the table asks run (:data:`QUICK_METHODS`:
+the fastest exact peer, pyDVL's CG, its low-rank Arnoldi, and Kronfluence's EK-FAC and K-FAC),
+each stopped at 10x demoscrub's time (at least 60 s): a stopped peer is more than 10x slower.
+``--full`` runs every method of :data:`METHODS` with the 20x limit.
 
 The quantity: every training demonstration's influence on the mean reference loss (eq. 11) at the
 same theta_hat, with the same damped curvature H + lambda I (lambda = l2 + 1e-3 x the largest
@@ -51,6 +57,9 @@ METHODS = (
     "kronfluence-kfac",
     "dattri-cg",
 )
+#: The methods ``make bench-peers`` runs unless ``--full`` is given.
+QUICK_METHODS = ("demoscrub", "pydvl-cg", "pydvl-arnoldi", "kronfluence-ekfac", "kronfluence-kfac")
+
 
 IMPORTS = {
     "demoscrub": "demoscrub.influence.scores",
@@ -270,12 +279,15 @@ def main() -> None:
                         help="training set sizes, e.g. 7200,100000 (100k with the 103k MLP "
                         "takes hours on a small CPU)")
     parser.add_argument("--policies", default="convnet,mlp")
-    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--full", action="store_true",
+                        help="every method, with --ratio-limit 20 unless given")
+    parser.add_argument("--methods", help="comma-separated (default: the quick set, or every "
+                        "method with --full)")
     parser.add_argument("--timeout", type=float, default=600,
                         help="the longest any method may run (seconds)")
-    parser.add_argument("--ratio-limit", type=float, default=20,
+    parser.add_argument("--ratio-limit", type=float,
                         help="stop a peer after this many times demoscrub's time (at least 60 s):"
-                        " past it, its ratio is only bounded")
+                        " past it, its ratio is only bounded (default 10, with --full 20)")
     parser.add_argument("--max-iter", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--memory-gb", type=float, default=12)
@@ -284,7 +296,13 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(args.child[0], Path(args.child[1]), args.threads)))
         return
-    methods = args.methods.split(",")
+    methods = (args.methods.split(",") if args.methods
+               else list(METHODS if args.full else QUICK_METHODS))
+    if args.ratio_limit is None:
+        args.ratio_limit = 20.0 if args.full else 10.0
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        parser.error(f"--methods: unknown {unknown[0]!r}; expected some of {', '.join(METHODS)}")
     for n in (int(x) for x in args.sizes.split(",")):
         for policy in args.policies.split(","):
             with tempfile.TemporaryDirectory() as tmp:
