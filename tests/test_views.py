@@ -57,12 +57,14 @@ def test_the_views_of_a_moment_are_consecutive_rows_sharing_its_action(filmed):
 
 def test_each_moment_keeps_its_single_view_capture_among_its_views(filmed):
     """The one-view benchmark is the same draw: each of its captures is one of the moment's
-    views, with the same state and action, in every set and share."""
+    views, with the same state (to rounding: the projections of V times the rows may round their
+    last bit otherwise, as numpy 1.24's vector loops did in one run) and action, in every set and
+    share."""
     one, three = filmed
     for a, b in ((one.clean, three.clean), (one.corrupted[0.32], three.corrupted[0.32]),
                  (one.test, three.test)):
         states = b.states.reshape(len(a), V, -1)
-        match = (np.abs(states - a.states[:, None]).max(axis=2) == 0).sum(axis=1)
+        match = (np.abs(states - a.states[:, None]).max(axis=2) <= 1e-9).sum(axis=1)
         assert (match == 1).all()
 
 
