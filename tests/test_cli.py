@@ -231,6 +231,31 @@ def test_a_real_process_prints_no_traceback(tmp_path):
     )
 
 
+def test_auto_chooses_among_the_candidates_given_and_refuses_others_in_one_line(tmp_path):
+    train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=5)
+    write_demoset(train, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    args = ("clean", tmp_path / "train.csv", tmp_path / "ref.csv", "--policy", "linear",
+            "--seed", "1", "--json")
+    weighed = {}
+    for given in ("cv-residual", "refit-residual, residual"):
+        done = run(*args, "--candidates", given, "--out", tmp_path / f"{len(weighed)}.csv")
+        assert done.exit_code == 0, done.output
+        table = json.loads(done.output)["diagnostics"]["candidates"]
+        weighed[given] = {row["detector"] for row in table}
+    assert weighed == {"cv-residual": {"none", "cv-residual"},
+                       "refit-residual, residual": {"none", "refit-residual", "residual"}}
+    for bad, message in (
+        (("--candidates", "cv-residual,nonsense"), "unknown candidate 'nonsense'; expected"),
+        (("--detector", "cv-residual", "--candidates", "cv-residual"),
+         "detector 'cv-residual' has no option 'candidates'"),
+    ):
+        out = tmp_path / "refused.csv"
+        done = run(*args, *bad, "--out", out)
+        assert done.exit_code == 2 and not out.exists()
+        assert message in done.output and len(done.output.strip().splitlines()) == 1
+
+
 def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     for name, bad_frac in (("clean", 0.0), ("bad", 0.1)):
         train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=bad_frac, seed=5)

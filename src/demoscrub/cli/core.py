@@ -148,6 +148,17 @@ def influence_options(f):
         help="--detector knn-shapley: K of the k-NN policy whose Shapley values are computed "
         "(default 5).",
     )(f)
+    f = click.option(
+        "--candidates",
+        metavar="LIST",
+        default=None,
+        callback=lambda ctx, param, value: None if value is None else tuple(
+            name.strip() for name in value.split(",") if name.strip()
+        ),
+        help="--detector auto: the detectors it chooses among, comma-separated (default its "
+        "own list, docs/detectors.md): add cv-forest, or give kinematic alone to remove only "
+        "rows whose angles contradict their key joints.",
+    )(f)
     return f
 
 
@@ -160,6 +171,7 @@ DETECTOR_OPTIONS = {
     "device": "device",
     "neighbours": "k",
     "refits": "refits",
+    "candidates": "candidates",
 }
 
 
@@ -422,6 +434,7 @@ def influence(
     batch_size,
     neighbours,
     refits,
+    candidates,
     seed,
     as_json,
     quiet,
@@ -659,6 +672,7 @@ def clean(
     batch_size,
     neighbours,
     refits,
+    candidates,
     seed,
     as_json,
     quiet,

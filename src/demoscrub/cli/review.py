@@ -144,6 +144,7 @@ def review(
     batch_size,
     refits,
     neighbours,
+    candidates,
     seed,
     as_json,
     quiet,
