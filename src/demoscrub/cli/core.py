@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 
 from demoscrub.atomic import all_or_nothing
-from demoscrub.cli.options import Finite
+from demoscrub.cli.options import Finite, comma_list
 from demoscrub.cli.paths import Command, Input, Output
 from demoscrub.cli.sources import dataset_options, key_options, load_set, load_sets
 from demoscrub.data.checks import check_trainable, implausible_warning
@@ -152,9 +152,7 @@ def influence_options(f):
         "--candidates",
         metavar="LIST",
         default=None,
-        callback=lambda ctx, param, value: None if value is None else tuple(
-            name.strip() for name in value.split(",") if name.strip()
-        ),
+        callback=lambda ctx, param, value: None if value is None else tuple(comma_list(value)),
         help="--detector auto: the detectors it chooses among, comma-separated (default its "
         "own list, docs/detectors.md): add cv-forest, or give kinematic alone to remove only "
         "rows whose angles contradict their key joints.",

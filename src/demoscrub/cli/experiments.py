@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 
 from demoscrub.atomic import all_or_nothing
+from demoscrub.cli.options import comma_list
 from demoscrub.detectors.registry import DEFAULT_DETECTOR
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.generator import (
@@ -56,7 +57,7 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
     if out_dir.exists() and not out_dir.is_dir():
         raise DemoscrubError(f"--out {out_dir}: exists and is not a folder")
     regimes = DEFAULT_REGIMES if regime == "both" else (regime,)
-    kinds = tuple(kind.strip() for kind in errors.split(",") if kind.strip())
+    kinds = tuple(comma_list(errors))
     try:
         for name in regimes:
             check_errors(kinds, name)
@@ -121,8 +122,7 @@ def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, d
     kinds = None
     if errors is not None:
         try:
-            kinds = check_error_kinds([k.strip() for k in errors.split(",") if k.strip()],
-                                      regimes)
+            kinds = check_error_kinds(comma_list(errors), regimes)
         except DemoscrubError as exc:
             raise DemoscrubError(f"--errors: {exc}") from None
     command = shlex.join(["demoscrub", "reproduce", "--out", str(out_dir), "--seed", str(seed),

@@ -1,4 +1,4 @@
-"""Option types shared by every command: numbers that must be finite."""
+"""Option types shared by every command: numbers that must be finite, comma-separated lists."""
 
 from __future__ import annotations
 
@@ -22,3 +22,8 @@ class Finite(click.FloatRange):
 
 #: Any finite float.
 FINITE = Finite()
+
+
+def comma_list(value: str) -> list[str]:
+    """The items of a comma-separated option value, stripped, blanks dropped."""
+    return [item.strip() for item in value.split(",") if item.strip()]

@@ -10,6 +10,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from demoscrub.cli.options import comma_list
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
 
@@ -67,7 +68,7 @@ class Sets:
 def _episode_list(value: str | None, fmt: str) -> list | None:
     if value is None:
         return None
-    items = [v.strip() for v in value.split(",") if v.strip()]
+    items = comma_list(value)
     if fmt in ("lerobot", "minari"):
         try:
             return [int(v) for v in items]
