@@ -195,7 +195,8 @@ def test_the_nao_copies_every_clip_frame_where_its_limits_allow(clips):
         np.testing.assert_allclose(got_forearm, forearm[inside], atol=1e-9)
         poses = mocap.nao_poses(clip)
         assert in_limits(poses)
-        np.testing.assert_array_equal(poses[inside], angles[inside])
+        # 1e-12, not bit for bit: numpy's vector paths may round the two calls' sums differently.
+        np.testing.assert_allclose(poses[inside], angles[inside], rtol=0, atol=1e-12)
         reached += inside.sum()
     assert reached > 50
 
