@@ -84,3 +84,19 @@ def test_the_closed_form_jacobian_is_the_projections_derivative():
             lambda p, n=n: _project(p[None], limbs[n : n + 1])[0], params[n]
         )
         torch.testing.assert_close(jacobian[n], expected, rtol=1e-10, atol=1e-8)
+
+
+def test_the_rotations_derivative_by_hand_is_forward_mode_autodiffs():
+    from torch.func import jvp
+
+    from demoscrub.detectors.kinematic import _rotation_t, _rotation_t_derivatives
+
+    generator = torch.Generator().manual_seed(0)
+    for scale in (3.0, 1.0, 1e-3, 1e-9, 0.0):  # down to the zero rotation the fits start from
+        axis = scale * torch.randn(200, 3, dtype=torch.float64, generator=generator)
+        got = _rotation_t_derivatives(axis)
+        for j in range(3):
+            direction = torch.zeros_like(axis)
+            direction[:, j] = 1.0
+            want = jvp(_rotation_t, (axis,), (direction,))[1]
+            torch.testing.assert_close(got[j], want, rtol=1e-12, atol=1e-14)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import make_sets
 from scipy.stats import chi2
 
@@ -54,3 +55,16 @@ def test_injected_bad_demonstration_is_the_most_negative():
     scores = residual(policy, train, ref, seed=5).score
     assert np.argmin(scores) == 17 and scores[17] < 0
     assert np.mean(np.delete(scores, 17) > 0) >= 0.95
+
+
+def test_the_chi2_quantile_has_its_closed_forms():
+    from scipy.special import ndtri
+
+    from demoscrub.detectors.residual import chi2_quantile
+
+    for q in (0.01, 0.5, 0.9, 0.99, 0.999):
+        # two degrees of freedom: an exponential of mean 2; one: a squared standard normal
+        assert chi2_quantile(q, 2) == pytest.approx(-2 * np.log1p(-q), rel=1e-12)
+        assert chi2_quantile(q, 1) == pytest.approx(ndtri((1 + q) / 2) ** 2, rel=1e-10)
+    # the median of chi2(k) approaches k (1 - 2 / (9 k))^3
+    assert chi2_quantile(0.5, 400) == pytest.approx(400 * (1 - 2 / 3600) ** 3, rel=1e-5)

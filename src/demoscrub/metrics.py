@@ -6,11 +6,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.metrics import average_precision_score, roc_auc_score
-from sklearn.model_selection import train_test_split
-from sklearn.pipeline import make_pipeline
-from sklearn.preprocessing import StandardScaler
-from sklearn.svm import SVC
 
 DEFAULT_PCR_THRESHOLD = 0.5
 COVARIATE_SHIFT_AUC = 0.80
@@ -36,6 +31,13 @@ def action_mse(predicted: np.ndarray, actual: np.ndarray) -> float:
 def covariate_shift_auc(train_states: np.ndarray, test_states: np.ndarray, seed: int = 0) -> float:
     """The paper's check: equally many training (label 1) and test (label 0) states, an RBF SVM
     trained on 80 %, AUC-ROC on the other 20 %. Below 0.80 means no covariate shift."""
+    # scikit-learn is imported where it is used: it is half a second of every command's start.
+    from sklearn.metrics import roc_auc_score
+    from sklearn.model_selection import train_test_split
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
     rng = np.random.default_rng(seed)
     n = min(len(train_states), len(test_states))
     a = np.asarray(train_states)[rng.choice(len(train_states), n, replace=False)]
@@ -74,6 +76,8 @@ def detection_quality(
     """Detection quality of ``suspicion`` (higher = more likely misleading: -influence for the
     paper's detector) and of the removal ``removed`` (indices; none when omitted) against the
     ``misleading`` mask."""
+    from sklearn.metrics import average_precision_score, roc_auc_score
+
     misleading = np.asarray(misleading, dtype=bool)
     removed = np.asarray([] if removed is None else removed, dtype=np.int64)
     hit = int(misleading[removed].sum())

@@ -21,7 +21,6 @@ from demoscrub.experiments.generator import (
     generate_benchmark,
     write_benchmark,
 )
-from demoscrub.experiments.reproduce import check_error_kinds
 from demoscrub.experiments.views import MAX_VIEWS
 from demoscrub.policies.nao_imitation import NaoImitationPolicy
 from demoscrub.progress import progress_bar
@@ -114,6 +113,7 @@ def reproduce(out_dir: Path, quick: bool, seed: int, regime: str, policy: str, d
     Prints the headline: test PCR before, after and for the oracle per training set, the
     detection AUROC, and the alpha chosen without the test set.
     """
+    from demoscrub.experiments.reproduce import check_error_kinds
     from demoscrub.report import headline_json, headline_text
     from demoscrub.report import reproduce as run
     from demoscrub.report.pages import jsonable

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch.func import jvp, vmap
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
@@ -61,20 +60,48 @@ def limb_directions(angles: np.ndarray) -> np.ndarray:
     return limbs / np.linalg.norm(limbs, axis=-1, keepdims=True)
 
 
-def _rotation_t(axis_angle: torch.Tensor) -> torch.Tensor:
-    """R^T [N, 3, 3] of the rotations by axis-angles [N, 3] (Rodrigues, entry by entry)."""
-    angle = torch.sqrt((axis_angle**2).sum(-1) + 1e-24)[:, None, None]
-    k = axis_angle / angle[:, :, 0]
+def _skew(k: torch.Tensor) -> torch.Tensor:
+    """The cross-product matrices [N, 3, 3] of vectors [N, 3]."""
     zero = torch.zeros_like(k[:, 0])
-    skew = torch.stack([
+    return torch.stack([
         torch.stack([zero, -k[:, 2], k[:, 1]], -1),
         torch.stack([k[:, 2], zero, -k[:, 0]], -1),
         torch.stack([-k[:, 1], k[:, 0], zero], -1),
     ], 1)
+
+
+def _angle_and_axis(axis_angle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(theta [N, 1, 1], the unit axis k [N, 3]) of axis-angles [N, 3], theta never 0."""
+    angle = torch.sqrt((axis_angle * axis_angle).sum(-1) + 1e-24)[:, None, None]
+    return angle, axis_angle / angle[:, :, 0]
+
+
+def _rotation_t(axis_angle: torch.Tensor) -> torch.Tensor:
+    """R^T [N, 3, 3] of the rotations by axis-angles [N, 3] (Rodrigues, entry by entry)."""
+    angle, k = _angle_and_axis(axis_angle)
+    skew = _skew(k)
     # skew @ skew = k k^T - (k . k) I, and R^T = I - sin skew + (1 - cos) skew @ skew.
     eye = torch.eye(3, dtype=axis_angle.dtype)
     square = k[:, :, None] * k[:, None, :] - (k * k).sum(-1)[:, None, None] * eye
     return eye - torch.sin(angle) * skew + (1 - torch.cos(angle)) * square
+
+
+def _rotation_t_derivatives(axis_angle: torch.Tensor) -> torch.Tensor:
+    """d R^T / d axis_angle[:, j] for j = 0, 1, 2: [3, N, 3, 3], differentiating
+    :func:`_rotation_t` by hand (forward-mode autodiff here imported torch's compiler, 0.7 s of
+    every command that ran the detector)."""
+    angle, k = _angle_and_axis(axis_angle)
+    skew = _skew(k)
+    square = skew @ skew
+    sin, cos = torch.sin(angle), torch.cos(angle)
+    out = []
+    for j in range(3):
+        d_angle = k[:, j, None, None]  # d theta / d a_j
+        d_k = (torch.eye(3, dtype=k.dtype)[j] - k * k[:, j, None]) / angle[:, :, 0]
+        d_skew = _skew(d_k)
+        out.append(-cos * d_angle * skew - sin * d_skew + sin * d_angle * square
+                   + (1 - cos) * (d_skew @ skew + skew @ d_skew))
+    return torch.stack(out)
 
 
 def _points(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
@@ -106,15 +133,12 @@ def _project(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
     return (_image(seen) + params[:, None, 3:5]).reshape(len(params), -1)
 
 
-_AXES = torch.eye(3, dtype=torch.float64)
-
-
 def _jacobian(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
-    """d _project / d params [N, 12, 8], in closed form but for R^T's derivative (forward mode):
-    per-row autodiff of the projection was most of the detector's time."""
+    """d _project / d params [N, 12, 8], in closed form: per-row autodiff of the projection was
+    most of the detector's time."""
     axis = params[:, :3]
     rotation_t = _rotation_t(axis)
-    d_rotation_t = vmap(lambda t: jvp(_rotation_t, (axis,), (t.expand_as(axis),))[1])(_AXES)
+    d_rotation_t = _rotation_t_derivatives(axis)
     points = _points(params, limbs)
     half, upper, fore = torch.exp(params[:, 5:8]).unbind(-1)
     zero = torch.zeros_like(limbs[:, 0])

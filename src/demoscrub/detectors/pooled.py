@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 import pandas as pd
-from scipy.stats import norm
+from scipy.special import ndtri
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores
@@ -50,7 +50,7 @@ def episode_tolerance(means: np.ndarray, codes: np.ndarray, quantile: float = OU
     logs = np.log(np.maximum(means[first], np.finfo(float).tiny))
     centre = np.median(logs)
     spread = MAD_TO_STD * np.median(np.abs(logs - centre))
-    return float(np.exp(centre + norm.ppf(quantile) * spread))
+    return float(np.exp(centre + ndtri(quantile) * spread))
 
 
 def episode_scores(losses: np.ndarray, episodes: np.ndarray) -> tuple[np.ndarray, float]:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
@@ -57,8 +57,14 @@ def outlier_tolerance(
 ) -> float:
     """tau: the loss a correct demonstration exceeds with probability ``1 - quantile``, if its
     ``n_actions`` errors are Gaussian with the scale the median loss implies."""
-    dist = chi2(n_actions)
-    return float(np.median(losses) * dist.ppf(quantile) / dist.median())
+    return float(np.median(losses) * chi2_quantile(quantile, n_actions)
+                 / chi2_quantile(0.5, n_actions))
+
+
+def chi2_quantile(q: float, k: int) -> float:
+    """The ``q`` quantile of the chi-squared distribution with ``k`` degrees of freedom (the
+    inverse regularised lower incomplete gamma function: scipy.stats costs 0.3 s to import)."""
+    return float(2.0 * gammaincinv(k / 2.0, q))
 
 
 def residual_scores(

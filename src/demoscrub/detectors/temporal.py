@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy.stats import norm
+from scipy.special import ndtri
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
@@ -70,7 +70,7 @@ def applies(train: DemoSet) -> bool:
 
 def threshold(max_shift: int) -> float:
     """z_0: the one-sided 97.5 % normal quantile, Bonferroni-corrected over 2 max_shift shifts."""
-    return float(norm.ppf(1 - (1 - OUTLIER_QUANTILE) / (2 * max_shift)))
+    return float(ndtri(1 - (1 - OUTLIER_QUANTILE) / (2 * max_shift)))
 
 
 def _shifted(values: np.ndarray, codes: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:

@@ -259,6 +259,18 @@ def _lbfgs_in(
     return iterations
 
 
+def fixed_features(module: nn.Module, states: torch.Tensor):
+    """(inputs, predict) with ``predict(inputs) == module(states)``: a demoscrub policy's features
+    computed once and its :meth:`~Policy.head`, where the features hold no trainable parameter (so
+    every training step skips them: the key-joint normalisation of ``nao-imitation`` was 15 % of
+    a step on 10,000 demonstrations), else the states and the module."""
+    if isinstance(module, Policy):
+        features = module.features(states)
+        if not features.requires_grad:
+            return features, module.head
+    return states, module
+
+
 #: L-BFGS iterations per call of the optimiser, between updates of the progress bar.
 LBFGS_CHUNK = 50
 
@@ -284,9 +296,11 @@ def _lbfgs(
         line_search_fn="strong_wolfe",
     )
 
+    inputs, predict = fixed_features(flat.module, s)
+
     def closure() -> torch.Tensor:
         optimizer.zero_grad()
-        loss = flat.loss_fn(flat.module(s), a).mean()
+        loss = flat.loss_fn(predict(inputs), a).mean()
         if flat.l2:
             loss = loss + 0.5 * flat.l2 * sum(p.pow(2).sum() for p in params)
         if objective.proximal:

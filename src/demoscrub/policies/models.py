@@ -1,8 +1,9 @@
 """Policy models pi_theta: states -> actions, each standardising its inputs and outputs inside.
 
 Standardisation lives in buffers (not parameters), so raw pixel coordinates work and the
-influence computation sees only the learned weights. Activations are smooth (tanh) so that the
-Hessian of the training loss is informative.
+influence computation sees only the learned weights. Activations are smooth (tanh, computed as
+2 sigmoid(2x) - 1: :mod:`demoscrub.policies.activation`) so that the Hessian of the training loss
+is informative.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import math
 
 import torch
 from torch import nn
+
+from demoscrub.policies.activation import Tanh
 
 
 class Standardize(nn.Module):
@@ -58,8 +61,12 @@ class Policy(nn.Module):
         """The core's input: standardised states (subclasses may add domain features)."""
         return self.state_norm(states)
 
+    def head(self, features: torch.Tensor) -> torch.Tensor:
+        """Raw actions from the core's input (what ``forward`` does after :meth:`features`)."""
+        return self.action_norm.inverse(self.core(features))
+
     def forward(self, states: torch.Tensor) -> torch.Tensor:
-        return self.action_norm.inverse(self.core(self.features(states)))
+        return self.head(self.features(states))
 
     def config(self) -> dict:
         """Constructor arguments, so a saved policy can be rebuilt."""
@@ -87,7 +94,7 @@ class MLPPolicy(Policy):
         layers: list[nn.Module] = []
         width = state_dim
         for h in self.hidden:
-            layers += [nn.Linear(width, h, dtype=torch.float64), nn.Tanh()]
+            layers += [nn.Linear(width, h, dtype=torch.float64), Tanh()]
             width = h
         layers.append(nn.Linear(width, action_dim, dtype=torch.float64))
         self.core = nn.Sequential(*layers)
@@ -118,11 +125,11 @@ class ConvNetPolicy(Policy):
         f64 = torch.float64
         self.core = nn.Sequential(
             JointConv(self.joints, coords, channels),
-            nn.Tanh(),
+            Tanh(),
             JointConv(self.joints, channels, channels),
-            nn.Tanh(),
+            Tanh(),
             nn.Linear(channels * self.joints, hidden, dtype=f64),
-            nn.Tanh(),
+            Tanh(),
             nn.Linear(hidden, action_dim, dtype=f64),
         )
 
