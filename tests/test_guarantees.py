@@ -276,6 +276,29 @@ def test_an_implausible_row_is_named_in_one_warning(files):
     assert all(line.startswith("demoscrub: ") for line in result.stderr.splitlines())
 
 
+def test_a_key_joint_at_zero_zero_is_named_in_one_warning_and_a_clean_set_gets_none(files):
+    frame = pd.read_csv(files / "train.csv")
+    states = [c for c in frame if c.startswith("state.")]
+    frame = frame.rename(columns={states[0]: "state.LWrist_x", states[1]: "state.LWrist_y"})
+    frame.to_csv(files / "joints.csv", index=False)
+    command = [sys.executable, "-m", "demoscrub", "influence", str(files / "joints.csv"),
+               str(files / "ref.csv"), "--policy", "linear", "-q", "--out"]
+    reference = pd.read_csv(files / "ref.csv").rename(
+        columns={states[0]: "state.LWrist_x", states[1]: "state.LWrist_y"})
+    reference.to_csv(files / "ref.csv", index=False)
+    clean = subprocess.run(command + [str(files / "a.csv")], capture_output=True, text=True)
+    assert clean.returncode == 0 and "warning" not in clean.stderr, clean.stderr
+    frame.loc[[3, 11], ["state.LWrist_x", "state.LWrist_y"]] = 0.0
+    frame.loc[5, "state.LWrist_x"] = 0.0  # one coordinate at zero is a position, not a miss
+    frame.to_csv(files / "joints.csv", index=False)
+    result = subprocess.run(command + [str(files / "b.csv")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    warnings = [line for line in result.stderr.splitlines() if "warning" in line]
+    assert len(warnings) == 1, result.stderr
+    assert "2 demonstration(s)" in warnings[0]
+    assert "line 5 LWrist, line 13 LWrist" in warnings[0], warnings[0]
+
+
 @pytest.mark.parametrize("damage", ["shapes", "no-config", "names", "truncated"])
 def test_a_damaged_policy_file_is_one_line(files, damage):
     payload = torch.load(files / "lin.pt", weights_only=True)

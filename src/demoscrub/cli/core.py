@@ -14,7 +14,7 @@ from demoscrub.atomic import all_or_nothing
 from demoscrub.cli.options import Finite, comma_list
 from demoscrub.cli.paths import Command, Input, Output
 from demoscrub.cli.sources import dataset_options, key_options, load_set, load_sets
-from demoscrub.data.checks import check_trainable, implausible_warning
+from demoscrub.data.checks import check_trainable, implausible_warning, undetected_warning
 from demoscrub.data.demoset import DemoSet
 from demoscrub.errors import DemoscrubError
 from demoscrub.influence import distributed
@@ -196,13 +196,14 @@ def detector_options(detector: str) -> dict:
 
 
 def _check_values(*sets: DemoSet) -> None:
-    """Refuse values too large to compute with; warn (one line per set) of implausible ones."""
+    """Refuse values too large to compute with; warn (one line per set and kind) of implausible
+    values and of key joints at (0, 0)."""
     for demos in sets:
         check_trainable(demos)
     for demos in sets:
-        warning = implausible_warning(demos)
-        if warning:
-            click.echo(f"demoscrub: warning: {warning}", err=True)
+        for warning in (implausible_warning(demos), undetected_warning(demos)):
+            if warning:
+                click.echo(f"demoscrub: warning: {warning}", err=True)
 
 
 def _policy_params(text: str | None) -> dict:

@@ -53,3 +53,33 @@ def implausible_warning(demos: DemoSet, listed: int = 5) -> str | None:
         f"{PLAUSIBLE_SPREAD:g} robust standard deviations from their column's median, beyond "
         f"any plausible range ({where}{more}); they will dominate the policy and its scores"
     )
+
+
+def undetected_joints(demos: DemoSet) -> list[tuple[int, str]]:
+    """(row, joint) for every 2-D key joint of a state at exactly (0, 0): where OpenPose and
+    tools after it write a joint they did not detect. Joints are the state columns ``J_x`` and
+    ``J_y`` of one stem ``J``."""
+    names = list(demos.state_names)
+    found: list[tuple[int, str]] = []
+    for col, name in enumerate(names):
+        if not name.endswith("_x") or f"{name[:-2]}_y" not in names:
+            continue
+        y = names.index(f"{name[:-2]}_y")
+        rows = np.flatnonzero((demos.states[:, col] == 0) & (demos.states[:, y] == 0))
+        found += [(int(r), name[:-2].removeprefix("state.")) for r in rows]
+    return sorted(found)
+
+
+def undetected_warning(demos: DemoSet, listed: int = 3) -> str | None:
+    """One line naming the demonstrations with a key joint at (0, 0), or None."""
+    found = undetected_joints(demos)
+    if not found:
+        return None
+    rows = sorted({row for row, _ in found})
+    where = ", ".join(f"{demos.where(row)} {joint}" for row, joint in found[:listed])
+    more = f" and {len(found) - listed} more" if len(found) > listed else ""
+    return (
+        f"{demos.source}: {len(rows)} demonstration(s) have a key joint at exactly (0, 0), "
+        f"where pose estimators write a joint they did not detect ({where}{more}); a policy "
+        f"often fits them, and --detector kinematic (the Nao layout) flags them"
+    )
