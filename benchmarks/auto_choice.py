@@ -18,6 +18,10 @@ Every rule is applied to the proposals of each candidate set of ``--subsets`` (`
 default candidates; ``with-cv-forest``: and the forest's ``cv-forest``, a default in session 8;
 ``all``: and ``cv-forest+cv``), so one run compares the candidate sets on the same re-fits.
 
+``--tolerance gaussian`` scores the residual candidates with the chi-square rule alone, as
+`auto` did through session 9; the default widens it to the tail of the teacher's held-out losses
+(``residual.tail_scale``), as `auto` does now.
+
 Test data is only read to judge; no rule sees it. Writes the per-proposal rows with ``--csv``.
 
     .venv/bin/python benchmarks/auto_choice.py [--regimes sessions] [--kinds glitch lag] [--csv f]
@@ -43,6 +47,7 @@ from demoscrub.detectors.select import (
     choose,
     choose_confirmed,
     choose_gated,
+    choose_tiered,
     propose,
     split_reference,
     standard_error,
@@ -58,7 +63,15 @@ SUBSETS = {
     "default": DEFAULT_CANDIDATES,
     "with-cv-forest": (*DEFAULT_CANDIDATES, "cv-forest"),
     "all": CANDIDATES,
+    "union": (*DEFAULT_CANDIDATES, *(f"{name}/gaussian" for name in
+                                     ("residual", "refit-residual", "cv-residual", "cv-combined"))),
 }
+
+
+#: The candidates whose tolerance the teacher's tail widens, and the suffix of their chi-square
+#: versions under ``--tolerance both``.
+WIDENED = ("residual", "refit-residual", "cv-residual", "cv-combined")
+GAUSSIAN = "/gaussian"
 
 
 def restricted(proposals, names):
@@ -67,9 +80,16 @@ def restricted(proposals, names):
             if key == () or any(name in names for name, _ in pairs)]
 
 
-def picks_of(losses, removed, clusters, seed=0):
-    """What each rule picks from ``losses``."""
-    return {
+def picks_of(losses, removed, clusters, seed=0, proposals=None):
+    """What each rule picks from ``losses`` (``tiered`` and ``one-se-teacher`` where
+    ``proposals`` hold chi-square versions of the widened candidates)."""
+    extra = {}
+    if proposals is not None and any(GAUSSIAN in n for pairs in proposals.values()
+                                     for n, _ in pairs):
+        teacher = [k for k in restricted(proposals, DEFAULT_CANDIDATES) if k in losses]
+        extra = {"one-se-teacher": choose({k: losses[k] for k in teacher}, removed, clusters),
+                 "tiered": choose_tiered(losses, removed, teacher, clusters)}
+    return extra | {
         "one-se": choose(losses, removed, clusters),
         "confirmed": choose_confirmed(losses, removed, clusters, seed=seed),
         "z2": choose_gated(losses, removed, clusters, bound=2.0),
@@ -89,22 +109,27 @@ def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
 
 
 def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
-              retrain=False, subsets=("default",), views=1, small=True, alphas=None):
+              retrain=False, subsets=("default",), views=1, small=True, alphas=None,
+              tolerance="teacher"):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
     bench = bench or generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
     train = bench.clean if share == 0 else bench.corrupted[share]
     misleading = (np.zeros(len(train), bool) if share == 0
                   else bench.labels[share]["misleading"].to_numpy() == 1)
-    names = sorted({name for subset in subsets for name in SUBSETS[subset]},
-                   key=CANDIDATES.index)
+    names = sorted({name for subset in subsets for name in SUBSETS[subset]
+                    if name in CANDIDATES}, key=CANDIDATES.index)
     options = AutoOptions(candidates=tuple(names),
                           **({} if refit_iter is None else {"refit_max_iter": refit_iter}),
                           **({} if alphas is None else {"alphas": tuple(alphas)}))
     start = time.perf_counter()
     base, _ = fit_policy(train, policy_name, seed=seed, **derivation_for(False))
     anchor, validation = split_reference(bench.reference, options.validation_share, seed)
-    scores = candidate_scores(base, train, anchor, options, seed, quiet=True)
+    scores = candidate_scores(base, train, anchor, options, seed, quiet=True,
+                              validation=validation if tolerance != "gaussian" else None)
+    if tolerance == "both":  # the chi-square rule's proposals beside the teacher's, renamed
+        plain = candidate_scores(base, train, anchor, options, seed, quiet=True)
+        scores |= {f"{name}{GAUSSIAN}": plain[name] for name in WIDENED if name in plain}
     proposals, masks = propose(scores, options.alphas, None, len(train))
     l2 = policy_l2(base)
     losses, pcrs = {}, {}
@@ -136,7 +161,8 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     picks = {}
     for subset in subsets:
         keys = restricted(proposals, SUBSETS[subset])
-        chosen_by = picks_of({k: losses[k] for k in keys}, removed, clusters, seed)
+        chosen_by = picks_of({k: losses[k] for k in keys}, removed, clusters, seed,
+                             {k: proposals[k] for k in keys})
         picks |= {(subset, rule): key for rule, key in chosen_by.items()}
     derived = {}
 
@@ -200,10 +226,13 @@ def main() -> None:
                         help="Algorithm 1's alphas each candidate proposes at (default auto's)")
     parser.add_argument("--full", action="store_true",
                         help="the paper-sized sets (7,200 training demonstrations), not the small")
+    parser.add_argument("--tolerance", choices=("teacher", "gaussian", "both"), default="teacher",
+                        help="the residual candidates' loss tolerance: widened to the tail of the "
+                        "teacher's held-out losses (auto's default) or the chi-square rule alone")
     args = parser.parse_args()
     extra = {"refit_iter": args.refit_iter, "retrain": args.retrain,
              "subsets": tuple(args.subsets), "views": args.views, "small": not args.full,
-             "alphas": args.alphas}
+             "alphas": args.alphas, "tolerance": args.tolerance}
     start = time.perf_counter()
     rows, chosen, evidence = [], [], []
     for regime in args.regimes:

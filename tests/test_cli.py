@@ -256,6 +256,31 @@ def test_auto_chooses_among_the_candidates_given_and_refuses_others_in_one_line(
         assert message in done.output and len(done.output.strip().splitlines()) == 1
 
 
+def test_the_outlier_rule_widens_to_the_teachers_tail_unless_gaussian_is_asked_for(tmp_path):
+    from test_detectors_select import heavy_tailed_sets
+
+    train, ref = heavy_tailed_sets(2.0, seed=3)  # Student-t noise: correct rows far out
+    write_demoset(train, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    args = ("clean", tmp_path / "train.csv", tmp_path / "ref.csv", "--policy", "linear",
+            "--seed", "0", "--candidates", "cv-residual")
+    removed = {}  # here: how many rows each rule puts beyond its tolerance
+    for rule in ("teacher", "gaussian"):
+        done = run(*args, "--outlier-rule", rule, "--json", "--out", tmp_path / f"{rule}.csv")
+        assert done.exit_code == 0, done.output
+        summary = json.loads(done.output)
+        removed[rule] = summary["diagnostics"]["n_negative"]  # rows beyond the tolerance
+        scale = summary["diagnostics"]["tolerance_scale"]
+        assert (scale > 1.5) if rule == "teacher" else scale == 1.0
+    assert removed["teacher"] < 0.5 * removed["gaussian"]
+    said = run(*args, "--out", tmp_path / "said.csv")
+    assert "as heavy-tailed as the chi-square rule assumes" in said.output
+    out = tmp_path / "refused.csv"
+    done = run(*args[:-2], "--detector", "cv-residual", "--outlier-rule", "teacher", "--out", out)
+    assert done.exit_code == 2 and not out.exists()
+    assert "has no option 'outlier_rule'" in done.output
+
+
 def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     for name, bad_frac in (("clean", 0.0), ("bad", 0.1)):
         train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=bad_frac, seed=5)

@@ -4,6 +4,7 @@ reference set, and removes as little as that evidence allows."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from conftest import make_sets
 
 from demoscrub.data.demoset import DemoSet
@@ -146,9 +147,11 @@ def test_when_nothing_earns_removal_the_rows_are_ranked_by_the_held_out_residual
     d = scores.diagnostics
     assert d["chosen"] == "none" and d["n_removed_chosen"] == 0
     assert d["scored_by"] == "cv-residual"
-    anchor, _ = split_reference(ref, AutoOptions().validation_share, seed=1)
-    expected = candidate_scores(policy, train, anchor, AutoOptions(), seed=1, quiet=True)
+    anchor, validation = split_reference(ref, AutoOptions().validation_share, seed=1)
+    expected = candidate_scores(policy, train, anchor, AutoOptions(), seed=1, quiet=True,
+                                validation=validation)
     np.testing.assert_array_equal(scores.score, expected["cv-residual"])
+    assert d["tolerance_scale"] == expected.tolerance_scale
     assert d["n_negative"] == int((expected["cv-residual"] < 0).sum())
 
 
@@ -238,3 +241,58 @@ def test_the_forest_candidates_are_the_forest_cross_validation_against_the_ancho
                         row.score / row.diagnostics["tolerance"])
     np.testing.assert_allclose(scores["cv-forest+cv"], shares, rtol=1e-12)
     assert not {"cv-forest", "cv-forest+cv"} & set(AutoOptions().candidates)  # asked for
+
+
+def heavy_tailed_sets(df: float | None, seed: int):
+    """A clean training and reference set of a = W s + noise, the noise Student-t with
+    ``df`` degrees of freedom (Gaussian when None): correct demonstrations, some of them far."""
+    rng = np.random.default_rng(seed)
+    w = rng.normal(size=(4, 3)) / 2
+
+    def demos(n: int, prefix: str) -> DemoSet:
+        states = rng.normal(size=(n, 4))
+        noise = rng.standard_t(df, size=(n, 3)) if df else rng.normal(size=(n, 3))
+        episodes = np.repeat(np.arange(n // 5), 5).astype(str)
+        return DemoSet(states, states @ w + 0.05 * noise, [f"state.{i}" for i in range(4)],
+                       [f"action.{i}" for i in range(3)], None, np.char.add(prefix, episodes))
+
+    return demos(400, "t"), demos(200, "r")
+
+
+def test_the_teachers_heavy_tail_widens_the_residual_tolerances_and_a_gaussian_one_does_not():
+    for df, widened in ((2.0, True), (None, False)):
+        train, ref = heavy_tailed_sets(df, seed=3)
+        policy, _ = fit_policy(train, "linear")
+        anchor, validation = split_reference(ref, AutoOptions().validation_share, seed=0)
+        plain = candidate_scores(policy, train, anchor, AutoOptions(), seed=0, quiet=True)
+        taught = candidate_scores(policy, train, anchor, AutoOptions(), seed=0, quiet=True,
+                                  validation=validation)
+        assert plain.tolerance_scale == 1.0
+        if widened:  # Student-t noise: the Gaussian rule takes the far correct rows for errors
+            assert taught.tolerance_scale > 1.5
+            for name in ("residual", "refit-residual", "cv-residual"):
+                assert (taught[name] < 0).sum() < 0.5 * (plain[name] < 0).sum(), name
+        else:
+            assert taught.tolerance_scale < 1.3
+        # The same rows, the same order: only the zero point moves, by the same amount for all.
+        for name in ("residual", "refit-residual", "cv-residual"):
+            shift = taught[name] - plain[name]
+            np.testing.assert_allclose(shift, shift[0], rtol=1e-9, atol=1e-12)
+
+
+def test_the_tail_scale_is_the_teachers_quantile_ratio_over_the_chi2_ones_and_never_below_1():
+    from demoscrub.detectors.residual import chi2_quantile, outlier_tolerance, tail_scale
+
+    rng = np.random.default_rng(0)
+    k = 8
+    gaussian = (rng.normal(size=(20000, k)) ** 2).mean(1)
+    assert tail_scale(gaussian, k) < 1.05  # the chi-square rule's own tail: next to no change
+    heavy = gaussian * np.exp(rng.normal(size=len(gaussian)))
+    train = gaussian * 3.0
+    widened = outlier_tolerance(train, k) * tail_scale(heavy, k)
+    # = the training set's median times the teacher's own 97.5 % / 50 % ratio
+    want = np.median(train) * np.quantile(heavy, 0.975) / np.median(heavy)
+    assert widened == pytest.approx(want, rel=1e-12)
+    assert tail_scale(0.5 * np.ones(50), k) == 1.0  # lighter than chi2: the Gaussian rule stays
+    assert tail_scale(np.zeros(5), k) == 1.0
+    assert chi2_quantile(0.975, k) > chi2_quantile(0.5, k)

@@ -157,6 +157,15 @@ def influence_options(f):
         "own list, docs/detectors.md): add cv-forest, or give kinematic alone to remove only "
         "rows whose angles contradict their key joints.",
     )(f)
+    f = click.option(
+        "--outlier-rule",
+        type=click.Choice(("teacher", "gaussian")),  # select.OUTLIER_RULES (imported late)
+        default=None,
+        help="--detector auto: the residual candidates' loss tolerance; teacher (default) "
+        "widens the chi-square rule to the tail of the teacher's own held-out losses, so that "
+        "rows fitted as well as the teacher's are kept; gaussian takes the chi-square rule "
+        "alone, and removes hard rows too where that helps the policy.",
+    )(f)
     return f
 
 
@@ -170,6 +179,7 @@ DETECTOR_OPTIONS = {
     "neighbours": "k",
     "refits": "refits",
     "candidates": "candidates",
+    "outlier_rule": "outlier_rule",
 }
 
 
@@ -434,6 +444,7 @@ def influence(
     neighbours,
     refits,
     candidates,
+    outlier_rule,
     seed,
     as_json,
     quiet,
@@ -672,6 +683,7 @@ def clean(
     neighbours,
     refits,
     candidates,
+    outlier_rule,
     seed,
     as_json,
     quiet,
@@ -824,6 +836,11 @@ def _choice_lines(d: dict) -> list[str]:
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
     ]
+    scale = d.get("tolerance_scale", 1.0)
+    if scale > 1.0:
+        lines.append(f"  the teacher's held-out losses are {scale:.2f}x as heavy-tailed as the "
+                     f"chi-square rule assumes: the residual tolerances were widened by it "
+                     f"(--outlier-rule gaussian keeps the rule)")
     return lines
 
 

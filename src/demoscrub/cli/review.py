@@ -145,6 +145,7 @@ def review(
     refits,
     neighbours,
     candidates,
+    outlier_rule,
     seed,
     as_json,
     quiet,

@@ -61,6 +61,23 @@ def outlier_tolerance(
                  / chi2_quantile(0.5, n_actions))
 
 
+def tail_scale(
+    teacher_losses: np.ndarray, n_actions: int, quantile: float = OUTLIER_QUANTILE
+) -> float:
+    """How much heavier than the chi-square rule's the tail of correct demonstrations' losses is,
+    judged on the teacher's: (q-quantile / median of ``teacher_losses``) over (the same ratio of
+    chi2_k), at least 1. :func:`outlier_tolerance` times it is the loss the teacher's own
+    demonstrations exceed with probability ``1 - quantile``, at the training set's scale: a
+    demonstration the policy fits as well as it fits the teacher's is not an outlier. Real motion
+    has heavy tails (rare poses), which the Gaussian rule takes for errors."""
+    teacher_losses = np.asarray(teacher_losses, dtype=np.float64)
+    median = float(np.median(teacher_losses)) if len(teacher_losses) else 0.0
+    if median <= 0:
+        return 1.0
+    shape = float(np.quantile(teacher_losses, quantile)) / median
+    return max(1.0, shape * chi2_quantile(0.5, n_actions) / chi2_quantile(quantile, n_actions))
+
+
 def chi2_quantile(q: float, k: int) -> float:
     """The ``q`` quantile of the chi-squared distribution with ``k`` degrees of freedom (the
     inverse regularised lower incomplete gamma function: scipy.stats costs 0.3 s to import)."""

@@ -54,14 +54,19 @@ from demoscrub.detectors.crossval import (
 from demoscrub.detectors.forest import cv_forest
 from demoscrub.detectors.kinematic import applies, kinematic_scores
 from demoscrub.detectors.pooled import episode_scores
-from demoscrub.detectors.residual import demonstration_losses, outlier_tolerance, residual_scores
+from demoscrub.detectors.residual import (
+    demonstration_losses,
+    outlier_tolerance,
+    residual_scores,
+    tail_scale,
+)
 from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, threshold
 from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.detectors.views import agreement_scores, moment_scores, moments
 from demoscrub.errors import DemoscrubError
 from demoscrub.fits import fit_all
 from demoscrub.handling import handle_groups
-from demoscrub.policies.fit import policy_l2, refit_model
+from demoscrub.policies.fit import fresh_model, policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
@@ -77,6 +82,10 @@ DEFAULT_CANDIDATES = (
 #: tolerance) removed up to 72 of 720 rows from clean ``sessions`` sets (benchmarks/README.md,
 #: "How auto chooses").
 CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
+#: How ``auto`` sets the residual candidates' loss tolerance: ``teacher`` widens the chi-square
+#: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
+#: keeps the chi-square rule alone (``auto`` through session 9).
+OUTLIER_RULES = ("teacher", "gaussian")
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
@@ -91,7 +100,8 @@ class AutoOptions:
     ``validation_share`` of the reference set held out, the L-BFGS budget of each proposal's
     re-fit, ``group_by`` (``"episode"`` when whole episodes are removed), the cross-validation's
     ``folds``, the forward passes' ``batch_size`` and the ``workers`` re-fits run at once
-    (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it)."""
+    (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it) and the
+    ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -101,8 +111,12 @@ class AutoOptions:
     folds: int = DEFAULT_FOLDS
     batch_size: int = 8192
     workers: int | None = None
+    outlier_rule: str = "teacher"
 
     def __post_init__(self) -> None:
+        if self.outlier_rule not in OUTLIER_RULES:
+            raise DemoscrubError(f"unknown outlier rule {self.outlier_rule!r}; expected one of "
+                                 f"{', '.join(OUTLIER_RULES)}")
         unknown = [c for c in self.candidates if c not in CANDIDATES]
         if unknown or not self.candidates:
             raise DemoscrubError(
@@ -152,6 +166,29 @@ def removal(scores: np.ndarray, alpha: float, labels: np.ndarray | None) -> np.n
     return ~handle_groups(scores, labels, "algorithm1", alpha)[1]
 
 
+class CandidateScores(dict):
+    """Every candidate's scores by name, and the ``tolerance_scale`` their loss tolerances were
+    widened by (:func:`~demoscrub.detectors.residual.tail_scale`; 1 without validation rows)."""
+
+    tolerance_scale: float = 1.0
+
+
+def teacher_tail(
+    policy: TrainedPolicy, anchor: DemoSet, validation: DemoSet, options: AutoOptions, seed: int
+) -> float:
+    """:func:`~demoscrub.detectors.residual.tail_scale` of the validation part's losses under a
+    policy of the same kind derived on the anchor part alone: how heavy-tailed the held-out
+    losses of correct demonstrations are, judged on the teacher's own, with nothing the
+    training set's errors could have taught (1 when the policy cannot be rebuilt)."""
+    model = fresh_model(policy.module, anchor.states, anchor.actions, l2=policy_l2(policy),
+                        seed=seed)
+    if model is None:
+        return 1.0
+    losses = demonstration_losses(model, validation.states, validation.actions,
+                                  options.batch_size)
+    return tail_scale(losses, anchor.action_dim)
+
+
 def candidate_scores(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -159,16 +196,24 @@ def candidate_scores(
     options: AutoOptions,
     seed: int,
     quiet: bool,
-) -> dict[str, np.ndarray]:
-    """Every candidate's scores, from one cross-validation against ``anchor``."""
+    validation: DemoSet | None = None,
+) -> CandidateScores:
+    """Every candidate's scores, from one cross-validation against ``anchor``. With
+    ``validation`` (reference demonstrations no fit sees), the loss tolerances of the residual
+    candidates are widened to the tail the teacher's own held-out losses show
+    (:func:`teacher_tail`; module docstring, step 2)."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
-    row_tolerance = outlier_tolerance(held.losses[held.kept], train.action_dim)
+    scale = 1.0 if validation is None else teacher_tail(policy, anchor, validation, options, seed)
+    row_tolerance = scale * outlier_tolerance(held.losses[held.kept], train.action_dim)
     row = row_tolerance - held.losses
-    scores = {
-        "residual": residual_scores(policy.module, train, batch_size=options.batch_size)[0],
-        "refit-residual": held.refit_scores,
+    residual, residual_tolerance = residual_scores(policy.module, train,
+                                                   batch_size=options.batch_size)
+    scores = CandidateScores({
+        "residual": residual + (scale - 1) * residual_tolerance,
+        "refit-residual": held.refit_scores + (scale - 1) * held.refit_tolerance,
         "cv-residual": row,
-    }
+    })
+    scores.tolerance_scale = scale
     has_episodes = train.episodes is not None and len(np.unique(train.episodes)) < len(train)
     if has_episodes:
         pooled, _ = episode_scores(held.losses, train.episodes)
@@ -197,7 +242,9 @@ def candidate_scores(
         scores["cv-forest+cv"] = np.minimum(
             forest.score / forest.diagnostics["tolerance"], row / row_tolerance
         )
-    return {name: scores[name] for name in options.candidates if name in scores}
+    chosen = CandidateScores({name: scores[name] for name in options.candidates if name in scores})
+    chosen.tolerance_scale = scale
+    return chosen
 
 
 def propose(
@@ -261,6 +308,24 @@ def choose(
         if difference.mean() <= standard_error(difference, clusters):
             within.append(key)
     return min(within, key=lambda key: (removed[key], losses[key].mean()))
+
+
+def choose_tiered(
+    losses: dict[tuple, np.ndarray],
+    removed: dict[tuple, int],
+    preferred: list[tuple],
+    clusters: np.ndarray | None = None,
+) -> tuple:
+    """:func:`choose` among the ``preferred`` proposals (removing nothing among them), unless
+    :func:`choose` over all of them picks another that beats that choice by more than one
+    standard error (paired, clustered): removing rows the preferred tolerances keep has to earn
+    its place."""
+    first = choose({k: losses[k] for k in preferred}, removed, clusters)
+    overall = choose(losses, removed, clusters)
+    if overall == first:
+        return first
+    difference = losses[first] - losses[overall]
+    return overall if difference.mean() > standard_error(difference, clusters) else first
 
 
 def half_splits(units: np.ndarray, splits: int, seed: int) -> list[np.ndarray]:
@@ -361,7 +426,8 @@ def auto(
             ],
         }
         return fallback
-    scores = candidate_scores(policy, train, anchor, options, seed, quiet)
+    scores = candidate_scores(policy, train, anchor, options, seed, quiet,
+                              validation if options.outlier_rule == "teacher" else None)
     labels = train.labels(options.group_by) if options.group_by else None
     proposals, masks = propose(scores, options.alphas, labels, len(train))
     l2 = policy_l2(policy)
@@ -398,6 +464,7 @@ def auto(
         "n_anchor": len(anchor),
         "n_validation": len(validation),
         "refits": len(masks),
+        "tolerance_scale": scores.tolerance_scale,
         "n_negative": int((scores[scored_by] < 0).sum()),
         "seconds": {"total": time.perf_counter() - start},
     }

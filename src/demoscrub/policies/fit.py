@@ -27,7 +27,7 @@ from demoscrub.policies.estimators import (
 )
 from demoscrub.policies.io import PolicyModel, TrainedPolicy, policy_name
 from demoscrub.policies.limiting_filter import LimitingFilter, nao_paper_filter
-from demoscrub.policies.models import POLICIES, make_policy
+from demoscrub.policies.models import POLICIES, Policy, make_policy
 from demoscrub.policies.nao_imitation import NaoImitationPolicy, check_layout
 
 NETWORK_L2 = 1e-4
@@ -161,6 +161,25 @@ def refit_model(
         polish=False, precision=torch.float32, quiet=quiet,
     )
     return module, report
+
+
+def fresh_model(
+    module: PolicyModel, states: np.ndarray, actions: np.ndarray, *, l2: float, seed: int,
+    max_iter: int = 1000,
+) -> PolicyModel | None:
+    """A model of ``module``'s kind and size derived afresh on (states, actions) alone: initial
+    weights from ``seed``, its own normalisation, float32 L-BFGS (an estimator is fitted afresh).
+    None for a module demoscrub cannot rebuild (a user's own network)."""
+    if isinstance(module, EstimatorModel):
+        return module.refitted(states, actions)
+    if not isinstance(module, Policy) or module.name not in POLICIES:
+        return None
+    fresh = make_policy(module.name, module.state_dim, module.action_dim, seed=seed,
+                        **{k: v for k, v in module.config().items()
+                           if k not in ("state_dim", "action_dim")})
+    derive_policy(fresh, states, actions, l2=l2, max_iter=max_iter, polish=False,
+                  precision=torch.float32)
+    return fresh
 
 
 def derivation_for(needs_minimum: bool) -> dict:
