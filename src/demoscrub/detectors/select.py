@@ -15,7 +15,17 @@ nothing fitted to any benchmark:
    (:mod:`demoscrub.detectors.temporal`) and ``temporal+cv`` likewise; with several camera views
    of a moment ``views``, ``views+cv`` and ``cv-moment`` (:mod:`demoscrub.detectors.views`);
    on request the policy-free ``cv-forest`` (:mod:`demoscrub.detectors.forest`), a random
-   forest's own cross-validation against the same anchor part.
+   forest's own cross-validation against the same anchor part. The residual candidates'
+   tolerances assume Gaussian action errors (the chi-square rule); the teacher's own
+   demonstrations say how heavy the tail of correct demonstrations' losses really is: a policy
+   of the same kind derived on the anchor part alone predicts the validation part, and where
+   those held-out losses are more heavy-tailed than the rule assumes (rare poses of real
+   motion), every residual tolerance is widened by the ratio (:func:`teacher_tail`,
+   ``--outlier-rule teacher``, the default). A demonstration the policy fits as well as it fits
+   the teacher's own is then not proposed for removal. On the benchmark's small real-motion
+   ``mocap`` sets this cut what clean sets lose from 15.5 % to 1.25 % and raised the precision
+   of removal from 0.56 to 0.77; on generated ``sessions`` sets it recovered less of the PCR
+   gap with errors present (0.39 against 0.56; benchmarks/README.md, session 10).
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
