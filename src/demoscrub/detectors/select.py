@@ -218,12 +218,11 @@ def candidate_scores(
     row = row_tolerance - held.losses
     residual, residual_tolerance = residual_scores(policy.module, train,
                                                    batch_size=options.batch_size)
-    scores = CandidateScores({
+    scores = {
         "residual": residual + (scale - 1) * residual_tolerance,
         "refit-residual": held.refit_scores + (scale - 1) * held.refit_tolerance,
         "cv-residual": row,
-    })
-    scores.tolerance_scale = scale
+    }
     has_episodes = train.episodes is not None and len(np.unique(train.episodes)) < len(train)
     if has_episodes:
         pooled, _ = episode_scores(held.losses, train.episodes)
