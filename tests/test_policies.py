@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import make_sets
+from torch import nn
 
 from demoscrub.errors import DemoscrubError
 from demoscrub.influence.functional import FlatPolicy
@@ -205,3 +206,20 @@ def test_keypoint_normalisation_ignores_camera_shift_scale_and_roll():
     torch.testing.assert_close(normalise_keypoints(moved), normalise_keypoints(states))
     normalised = normalise_keypoints(states).reshape(10, 6, 2)
     torch.testing.assert_close(normalised[:, 0], torch.tensor([[0.5, 0.0]]).double().expand(10, 2))
+
+
+def test_a_fresh_model_is_of_the_same_kind_and_owes_nothing_to_the_modules_weights():
+    from demoscrub.policies.fit import fresh_model
+
+    train, _, _ = make_sets(n_train=120, seed=9)
+    anchor, _, _ = make_sets(n_train=60, seed=10)
+    one, _ = fit_policy(train, "convnet", seed=1, max_iter=50, polish=False)
+    two, _ = fit_policy(train.subset(np.arange(60)), "convnet", seed=2, max_iter=20, polish=False)
+    a = fresh_model(one.module, anchor.states, anchor.actions, l2=1e-4, seed=0, max_iter=30)
+    b = fresh_model(two.module, anchor.states, anchor.actions, l2=1e-4, seed=0, max_iter=30)
+    assert type(a) is type(one.module) and a.config() == one.module.config()
+    states = torch.as_tensor(anchor.states)
+    torch.testing.assert_close(a(states), b(states), rtol=0, atol=0)
+    # Its normalisation is the anchor's own, not the module's.
+    torch.testing.assert_close(a.state_norm.mean, torch.as_tensor(anchor.states).mean(0))
+    assert fresh_model(nn.Linear(3, 2), anchor.states, anchor.actions, l2=0.0, seed=0) is None
