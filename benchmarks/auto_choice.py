@@ -59,19 +59,18 @@ from demoscrub.policies.fit import derivation_for, fit_policy, policy_l2, refit_
 from demoscrub.policies.io import TrainedPolicy
 
 RULES = ("one-se", "confirmed", "z2", "gated", "best")
+#: The candidates given chi-square versions beside the teacher's under ``--tolerance both``, and
+#: the suffix of their names.
+WITH_GAUSSIAN = ("residual", "refit-residual", "cv-residual", "cv-combined")
+GAUSSIAN = "/gaussian"
+
+
 SUBSETS = {
     "default": DEFAULT_CANDIDATES,
     "with-cv-forest": (*DEFAULT_CANDIDATES, "cv-forest"),
     "all": CANDIDATES,
-    "union": (*DEFAULT_CANDIDATES, *(f"{name}/gaussian" for name in
-                                     ("residual", "refit-residual", "cv-residual", "cv-combined"))),
+    "union": (*DEFAULT_CANDIDATES, *(f"{name}{GAUSSIAN}" for name in WITH_GAUSSIAN)),
 }
-
-
-#: The candidates whose tolerance the teacher's tail widens, and the suffix of their chi-square
-#: versions under ``--tolerance both``.
-WIDENED = ("residual", "refit-residual", "cv-residual", "cv-combined")
-GAUSSIAN = "/gaussian"
 
 
 def restricted(proposals, names):
@@ -129,7 +128,7 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
                               validation=validation if tolerance != "gaussian" else None)
     if tolerance == "both":  # the chi-square rule's proposals beside the teacher's, renamed
         plain = candidate_scores(base, train, anchor, options, seed, quiet=True)
-        scores |= {f"{name}{GAUSSIAN}": plain[name] for name in WIDENED if name in plain}
+        scores |= {f"{name}{GAUSSIAN}": plain[name] for name in WITH_GAUSSIAN if name in plain}
     proposals, masks = propose(scores, options.alphas, None, len(train))
     l2 = policy_l2(base)
     losses, pcrs = {}, {}

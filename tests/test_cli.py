@@ -281,6 +281,14 @@ def test_the_outlier_rule_widens_to_the_teachers_tail_unless_gaussian_is_asked_f
     assert "has no option 'outlier_rule'" in done.output
 
 
+def test_the_outlier_rules_offered_are_the_ones_auto_knows():
+    from demoscrub.detectors.select import OUTLIER_RULES
+
+    for name in ("clean", "influence", "review"):
+        option = next(p for p in cli.commands[name].params if p.name == "outlier_rule")
+        assert tuple(option.type.choices) == OUTLIER_RULES, name
+
+
 def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     for name, bad_frac in (("clean", 0.0), ("bad", 0.1)):
         train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=bad_frac, seed=5)

@@ -296,3 +296,13 @@ def test_the_tail_scale_is_the_teachers_quantile_ratio_over_the_chi2_ones_and_ne
     assert tail_scale(0.5 * np.ones(50), k) == 1.0  # lighter than chi2: the Gaussian rule stays
     assert tail_scale(np.zeros(5), k) == 1.0
     assert chi2_quantile(0.975, k) > chi2_quantile(0.5, k)
+
+
+def test_the_teachers_policy_is_derived_only_for_candidates_whose_tolerance_it_widens():
+    train, ref = heavy_tailed_sets(2.0, seed=3)
+    policy, _ = fit_policy(train, "linear")
+    anchor, validation = split_reference(ref, AutoOptions().validation_share, seed=0)
+    for candidates, widened in ((("cv-episode",), False), (("cv-episode", "cv-residual"), True)):
+        scores = candidate_scores(policy, train, anchor, AutoOptions(candidates=candidates),
+                                  seed=0, quiet=True, validation=validation)
+        assert (scores.tolerance_scale > 1.5) == widened, candidates

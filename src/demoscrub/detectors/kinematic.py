@@ -94,10 +94,11 @@ def _rotation_t_derivatives(axis_angle: torch.Tensor) -> torch.Tensor:
     skew = _skew(k)
     square = skew @ skew
     sin, cos = torch.sin(angle), torch.cos(angle)
+    eye = torch.eye(3, dtype=k.dtype)
     out = []
     for j in range(3):
         d_angle = k[:, j, None, None]  # d theta / d a_j
-        d_k = (torch.eye(3, dtype=k.dtype)[j] - k * k[:, j, None]) / angle[:, :, 0]
+        d_k = (eye[j] - k * k[:, j, None]) / angle[:, :, 0]
         d_skew = _skew(d_k)
         out.append(-cos * d_angle * skew - sin * d_skew + sin * d_angle * square
                    + (1 - cos) * (d_skew @ skew + skew @ d_skew))

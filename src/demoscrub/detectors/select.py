@@ -92,6 +92,11 @@ DEFAULT_CANDIDATES = (
 #: tolerance) removed up to 72 of 720 rows from clean ``sessions`` sets (benchmarks/README.md,
 #: "How auto chooses").
 CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
+#: The candidates whose zero point is a residual loss tolerance, which the teacher's tail widens.
+WIDENED = (
+    "residual", "refit-residual", "cv-residual", "cv-combined", "kinematic+cv", "temporal+cv",
+    "views+cv", "cv-moment", "cv-forest+cv",
+)
 #: How ``auto`` sets the residual candidates' loss tolerance: ``teacher`` widens the chi-square
 #: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
 #: keeps the chi-square rule alone (``auto`` through session 9).
@@ -213,7 +218,8 @@ def candidate_scores(
     candidates are widened to the tail the teacher's own held-out losses show
     (:func:`teacher_tail`; module docstring, step 2)."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
-    scale = 1.0 if validation is None else teacher_tail(policy, anchor, validation, options, seed)
+    widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
+    scale = teacher_tail(policy, anchor, validation, options, seed) if widen else 1.0
     row_tolerance = scale * outlier_tolerance(held.losses[held.kept], train.action_dim)
     row = row_tolerance - held.losses
     residual, residual_tolerance = residual_scores(policy.module, train,
