@@ -10,12 +10,21 @@ from conftest import make_sets
 
 from demoscrub.cli.main import cli
 from demoscrub.data.demoset import DemoSet
+from demoscrub.data.io import read_demoset, write_demoset
 from demoscrub.detectors.crossval import held_out_losses
 from demoscrub.detectors.residual import outlier_tolerance
-from demoscrub.detectors.select import AutoOptions, candidate_scores
+from demoscrub.detectors.select import (
+    AutoOptions,
+    alpha_removing_only,
+    auto,
+    candidate_scores,
+    contradicted_first,
+    removal,
+)
 from demoscrub.detectors.temporal import frame_lags, lag_scores
 from demoscrub.detectors.views import (
     agreement_scores,
+    contradictions,
     cv_moment,
     moment_median,
     moments,
@@ -23,7 +32,8 @@ from demoscrub.detectors.views import (
 )
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.generator import generate_benchmark
-from demoscrub.pipeline import fit_policy
+from demoscrub.handling import algorithm1
+from demoscrub.pipeline import clean, fit_policy
 
 V = 3
 
@@ -184,3 +194,82 @@ def test_auto_weighs_the_view_candidates_only_where_moments_have_views():
     assert {"views", "views+cv", "cv-moment"} <= set(scores)
     np.testing.assert_array_equal(scores["views+cv"],
                                   np.minimum(scores["views"], scores["cv-residual"]))
+
+
+def test_only_a_view_off_an_exact_majority_of_three_or_more_is_a_contradiction():
+    demos = tiny_views()
+    codes = by_moment(demos)
+    scores, tolerance = agreement_scores(demos.actions, codes)
+    np.testing.assert_array_equal(np.flatnonzero(contradictions(scores, tolerance, codes)), [4])
+    # Views that never agree exactly (a positive tolerance) contradict nothing.
+    assert not contradictions(scores, 1e-3, codes).any()
+    # Two views of a moment cannot say which one is wrong.
+    pairs = np.repeat(np.arange(6), 2)
+    two = agreement_scores(demos.actions, pairs)
+    assert (two[0] < 0).sum() == 2 and not contradictions(*two, pairs).any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_contradicted_rows_go_first_and_algorithm1_handles_the_rest_as_alone(seed):
+    rng = np.random.default_rng(seed)
+    values = rng.normal(0.5, 1.0, 300) * rng.choice([1e-4, 1.0, 30.0])
+    contradicted = rng.random(300) < 0.05
+    agreement = np.where(contradicted, -rng.uniform(0.1, 2.0, 300), 0.0)
+    settled = contradicted_first(values, contradicted, agreement)
+    rest = np.flatnonzero(~contradicted)
+    for alpha in (0.0, 0.05, 0.1, 0.2, 0.5, 0.99):
+        removed = removal(settled, alpha, None)
+        assert removed[contradicted].all()
+        alone = np.zeros(300, dtype=bool)
+        alone[rest[algorithm1(values[rest], alpha).removed]] = True
+        np.testing.assert_array_equal(removed & ~contradicted, alone)
+    # Among themselves the contradicted go by how far their views disagree.
+    order = algorithm1(settled, 0.05).removed[: contradicted.sum()]
+    assert (np.diff(agreement[order]) >= 0).all()
+    np.testing.assert_array_equal(
+        removal(settled, alpha_removing_only(settled, contradicted), None), contradicted)
+
+
+def multi_view_sets(wrong_views: int, seed: int = 6):
+    """A linear task filmed by three views a moment (120 moments, 360 rows), with one view of
+    ``wrong_views`` moments recording another moment's action; and its reference set."""
+    train, ref, _ = make_sets(n_train=120, n_ref=80, bad_frac=0.0, seed=seed)
+    rng = np.random.default_rng(seed)
+    states = np.repeat(train.states, V, axis=0) + rng.normal(0, 0.01, (360, train.states.shape[1]))
+    actions = np.repeat(train.actions, V, axis=0)
+    wrong = V * rng.choice(120, wrong_views, replace=False) + rng.integers(0, V, wrong_views)
+    actions[wrong] = actions[(wrong + 7 * V) % 360]
+    frame = pd.DataFrame({"frame": np.repeat(np.arange(120) % 10, V)})
+    viewed = DemoSet(states, actions, ids=np.array([f"r{i}" for i in range(360)]),
+                     episodes=np.repeat(np.arange(120) // 10, V), extra=frame)
+    return viewed, ref, np.isin(np.arange(360), wrong)
+
+
+def test_auto_removes_every_view_the_others_contradict_whatever_it_chooses():
+    viewed, ref, wrong = multi_view_sets(wrong_views=9)
+    outcome = clean(viewed, ref, "linear", group_by=None)
+    d = outcome.scores.diagnostics
+    assert d["n_contradicted"] == 9
+    assert not outcome.kept_rows[wrong].any()
+    assert (outcome.scores.score[wrong] < outcome.scores.score[~wrong].min()).all()
+    # Grouped by episode, one wrong view does not take its episode: nothing is settled.
+    policy, _ = fit_policy(viewed, "linear")
+    grouped = auto(policy, viewed, ref, AutoOptions(group_by="episode"))
+    assert grouped.diagnostics["n_contradicted"] == 0
+    # Without views among the candidates the views settle nothing either.
+    plain = auto(policy, viewed, ref, AutoOptions(candidates=("cv-residual",)))
+    assert plain.diagnostics["n_contradicted"] == 0
+
+
+def test_clean_says_how_many_rows_the_views_contradict_and_removes_them(tmp_path):
+    viewed, ref, wrong = multi_view_sets(wrong_views=5, seed=8)
+    write_demoset(viewed, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    out = tmp_path / "kept.csv"
+    done = CliRunner().invoke(cli, ["clean", str(tmp_path / "train.csv"), str(tmp_path / "ref.csv"),
+                                    "--policy", "linear", "--out", str(out)])
+    assert done.exit_code == 0, done.output
+    assert ("5 rows record an action the other camera views of their moment contradict"
+            in done.output)
+    kept = read_demoset(out)
+    assert len(kept) <= 355 and not set(viewed.ids[wrong]) & set(kept.ids)

@@ -825,14 +825,22 @@ def _choice_lines(d: dict) -> list[str]:
         return []  # nothing was chosen: the fallback's warning says why
     best = min(d["candidates"], key=lambda c: c["validation_loss"])
     none = next(c for c in d["candidates"] if c["detector"] == "none")
+    contradicted = d.get("n_contradicted", 0)
+    beyond = f" beyond the {contradicted} contradicted rows" if contradicted else ""
     chose = (
-        f"to remove nothing (rows ranked by {d['scored_by']})" if d["chosen"] == "none"
+        f"to remove nothing{beyond} (rows ranked by {d['scored_by']})" if d["chosen"] == "none"
         else f"{d['chosen']} at alpha {d['alpha']:g} ({d['n_removed_chosen']} rows)"
     )
     lines = [
         f"auto: chose {chose} on {d['n_validation']} held-out reference demonstrations, "
         f"{d['refits']} re-fits in {d['seconds']['total']:.1f} s",
-        f"  validation loss: removing nothing {none['validation_loss']:.6g}, best "
+    ]
+    if contradicted:
+        lines.append(f"  {contradicted} rows record an action the other camera views of their "
+                     f"moment contradict (elsewhere the views agree exactly): every proposal "
+                     f"removes them first")
+    lines += [
+        f"  validation loss: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
     ]

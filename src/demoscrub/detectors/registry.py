@@ -13,6 +13,8 @@ row's own (:mod:`demoscrub.detectors.pooled`).
 seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
 ``temporal``: operator lag, a frame's residual along the motion the policy predicts to another
 frame of its episode (:mod:`demoscrub.detectors.temporal`).
+``jitter``: careless operators, an episode's residuals rough from one frame to the next where a
+recorded motion is smooth (:mod:`demoscrub.detectors.jitter`).
 ``views``: with several camera views of a moment, how far each view's action is from the
 moment's median; ``cv-moment``: the held-out losses pooled over a moment's views, with the row's
 own (:mod:`demoscrub.detectors.views`).
@@ -35,6 +37,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Detector, Scores
 from demoscrub.detectors.crossval import CrossvalOptions, cv_residual
 from demoscrub.detectors.forest import cv_forest
+from demoscrub.detectors.jitter import JitterOptions, jitter
 from demoscrub.detectors.kinematic import KinematicOptions, kinematic
 from demoscrub.detectors.knn import KnnShapleyOptions, knn_shapley
 from demoscrub.detectors.loo import LooOptions, loo
@@ -65,6 +68,7 @@ DETECTORS: dict[str, Detector] = {
         Detector("cv-moment", cv_moment, CrossvalOptions, "row or moment beyond tolerance"),
         Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
         Detector("temporal", temporal, TemporalOptions, "a frame recording another's action"),
+        Detector("jitter", jitter, JitterOptions, "an episode rough from frame to frame"),
         Detector("knn-shapley", knn_shapley, KnnShapleyOptions, "exact Shapley value, k-NN policy"),
         Detector("loo", loo, LooOptions, "leave-one-episode-out effect on the reference loss"),
         Detector("auto", auto, AutoOptions, "chosen on a held-out part of the reference set"),

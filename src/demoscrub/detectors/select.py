@@ -12,8 +12,10 @@ nothing fitted to any benchmark:
    ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
    and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance;
    with episodes of several frames the lag detector ``temporal``
-   (:mod:`demoscrub.detectors.temporal`) and ``temporal+cv`` likewise; with several camera views
-   of a moment ``views``, ``views+cv`` and ``cv-moment`` (:mod:`demoscrub.detectors.views`);
+   (:mod:`demoscrub.detectors.temporal`) and ``temporal+cv`` likewise, and the careless
+   operators' ``jitter`` (:mod:`demoscrub.detectors.jitter`) and ``jitter+cv``; with several
+   camera views of a moment ``views``, ``views+cv`` and ``cv-moment``
+   (:mod:`demoscrub.detectors.views`), a view the others contradict removed by every proposal;
    on request the policy-free ``cv-forest`` (:mod:`demoscrub.detectors.forest`), a random
    forest's own cross-validation against the same anchor part. The residual candidates'
    tolerances assume Gaussian action errors (the chi-square rule); the teacher's own
@@ -62,6 +64,7 @@ from demoscrub.detectors.crossval import (
     held_out_losses,
 )
 from demoscrub.detectors.forest import cv_forest
+from demoscrub.detectors.jitter import jitter_scores
 from demoscrub.detectors.kinematic import applies, kinematic_scores
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import (
@@ -72,17 +75,23 @@ from demoscrub.detectors.residual import (
 )
 from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, threshold
 from demoscrub.detectors.temporal import applies as has_frames
-from demoscrub.detectors.views import agreement_scores, moment_scores, moments
+from demoscrub.detectors.views import (
+    agreement_scores,
+    contradictions,
+    moment_scores,
+    moments,
+)
 from demoscrub.errors import DemoscrubError
 from demoscrub.fits import fit_all
-from demoscrub.handling import handle_groups
+from demoscrub.handling import handle_groups, negative_proportion
 from demoscrub.policies.fit import fresh_model, policy_l2, refit_model
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
 DEFAULT_CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv", "temporal", "temporal+cv", "views", "views+cv", "cv-moment",
+    "kinematic+cv", "temporal", "temporal+cv", "jitter", "jitter+cv", "views", "views+cv",
+    "cv-moment",
 )
 #: Every candidate ``auto`` can weigh. The forest's two only when asked for: with ``cv-forest``
 #: among the defaults, `auto` removed 223 of 720 rows where 145 were misleading (precision 0.43,
@@ -95,7 +104,7 @@ CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
 #: The candidates whose zero point is a residual loss tolerance, which the teacher's tail widens.
 WIDENED = (
     "residual", "refit-residual", "cv-residual", "cv-combined", "kinematic+cv", "temporal+cv",
-    "views+cv", "cv-moment", "cv-forest+cv",
+    "jitter+cv", "views+cv", "cv-moment", "cv-forest+cv",
 )
 #: How ``auto`` sets the residual candidates' loss tolerance: ``teacher`` widens the chi-square
 #: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
@@ -107,6 +116,9 @@ MIN_VALIDATION = 10
 PAPER_ALPHA = 0.10
 #: The scores reported when removing nothing is chosen (and the fallback's detector).
 RANKING_WHEN_NONE = "cv-residual"
+#: How far below the other scores the rows the camera views contradict are put: while one of
+#: them is left, r stays above 100/101, so Algorithm 1 at any alpha up to 0.99 removes them all.
+CONTRADICTED_MARGIN = 100.0
 
 
 @dataclass(frozen=True)
@@ -182,10 +194,31 @@ def removal(scores: np.ndarray, alpha: float, labels: np.ndarray | None) -> np.n
 
 
 class CandidateScores(dict):
-    """Every candidate's scores by name, and the ``tolerance_scale`` their loss tolerances were
-    widened by (:func:`~demoscrub.detectors.residual.tail_scale`; 1 without validation rows)."""
+    """Every candidate's scores by name, the ``tolerance_scale`` their loss tolerances were
+    widened by (:func:`~demoscrub.detectors.residual.tail_scale`; 1 without validation rows) and
+    the rows the camera views ``contradicted`` (:func:`~demoscrub.detectors.views.contradictions`;
+    None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores."""
 
     tolerance_scale: float = 1.0
+    contradicted: np.ndarray | None = None
+    agreement: np.ndarray | None = None
+
+
+def contradicted_first(values: np.ndarray, contradicted: np.ndarray,
+                       agreement: np.ndarray) -> np.ndarray:
+    """``values`` with the ``contradicted`` rows put below all the others, in the order of their
+    views' disagreement (``agreement``): at least :data:`CONTRADICTED_MARGIN` times the total
+    magnitude of the rest (plus one), so that Algorithm 1 removes all of them before any other
+    row, and the rest as ``values`` rank them."""
+    floor = CONTRADICTED_MARGIN * (np.abs(values[~contradicted]).sum() + 1.0)
+    share = agreement / agreement[contradicted].min()
+    return np.where(contradicted, -floor * (1.0 + share), values)
+
+
+def alpha_removing_only(values: np.ndarray, contradicted: np.ndarray) -> float:
+    """The alpha at which Algorithm 1 on :func:`contradicted_first` scores stops right after the
+    ``contradicted`` rows: r of the rest, with room for the rounding of its sums."""
+    return min(1.0, negative_proportion(values[~contradicted]) * (1 + 1e-9) + 1e-15)
 
 
 def teacher_tail(
@@ -241,8 +274,10 @@ def candidate_scores(
         # both as the share of their own tolerance, so that neither's units decide.
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
     codes = moments(train)
+    contradicted = None
     if codes is not None:
-        agreement, _ = agreement_scores(train.actions, codes)
+        agreement, agreement_tolerance = agreement_scores(train.actions, codes)
+        contradicted = contradictions(agreement, agreement_tolerance, codes)
         scores["views"] = agreement
         scores["views+cv"] = np.minimum(agreement, row)  # both in units of the loss
         scores["cv-moment"] = np.minimum(row, moment_scores(held.losses, codes)[0])
@@ -251,6 +286,10 @@ def candidate_scores(
         lag, _ = frame_lags(train, predictions)
         scores["temporal"] = lag
         scores["temporal+cv"] = np.minimum(lag / threshold(MAX_SHIFT), row / row_tolerance)
+        rough, rough_tolerance = jitter_scores(train, predictions)
+        scores["jitter"] = rough
+        scores["jitter+cv"] = np.minimum(rough / max(rough_tolerance, np.finfo(float).tiny),
+                                         row / row_tolerance)
     if {"cv-forest", "cv-forest+cv"} & set(options.candidates):
         forest = cv_forest(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
         scores["cv-forest"] = forest.score
@@ -259,18 +298,24 @@ def candidate_scores(
         )
     chosen = CandidateScores({name: scores[name] for name in options.candidates if name in scores})
     chosen.tolerance_scale = scale
+    if contradicted is not None and contradicted.any() and "views" in options.candidates:
+        chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
 
 
 def propose(
-    scores: dict[str, np.ndarray], alphas, labels: np.ndarray | None, n: int
+    scores: dict[str, np.ndarray], alphas, labels: np.ndarray | None, n: int,
+    settled: np.ndarray | None = None,
 ) -> tuple[dict[tuple, list[tuple[str, float]]], dict[tuple, np.ndarray]]:
-    """Every distinct removal the candidates propose at each alpha, and removing nothing: per
-    removal (the tuple of removed rows) the (detector, alpha) pairs proposing it, and its mask.
-    A removal of every row is no proposal."""
-    nothing = np.zeros(n, dtype=bool)
-    proposals: dict[tuple, list[tuple[str, float]]] = {(): [("none", 1.0)]}
-    masks: dict[tuple, np.ndarray] = {(): nothing}
+    """Every distinct removal the candidates propose at each alpha, and removing nothing (beyond
+    the ``settled`` rows, which every proposal removes): per removal (the tuple of removed rows)
+    the (detector, alpha) pairs proposing it, and its mask. A removal of every row is no
+    proposal."""
+    nothing = np.zeros(n, dtype=bool) if settled is None else settled.copy()
+    proposals: dict[tuple, list[tuple[str, float]]] = {
+        tuple(np.flatnonzero(nothing)): [("none", 1.0)]
+    }
+    masks: dict[tuple, np.ndarray] = {tuple(np.flatnonzero(nothing)): nothing}
     for name, values in scores.items():
         for alpha in alphas:
             mask = removal(values, alpha, labels)
@@ -444,7 +489,12 @@ def auto(
     scores = candidate_scores(policy, train, anchor, options, seed, quiet,
                               validation if options.outlier_rule == "teacher" else None)
     labels = train.labels(options.group_by) if options.group_by else None
-    proposals, masks = propose(scores, options.alphas, labels, len(train))
+    scale = scores.tolerance_scale
+    settled = scores.contradicted if labels is None else None
+    if settled is not None:  # the views prove these wrong: every proposal removes them
+        scores = {name: contradicted_first(values, settled, scores.agreement)
+                  for name, values in scores.items()}
+    proposals, masks = propose(scores, options.alphas, labels, len(train), settled)
     l2 = policy_l2(policy)
     with progress_bar("choosing the detector (re-fits)", len(masks), quiet) as bar:
         each = fit_all(
@@ -460,6 +510,8 @@ def auto(
     scored_by = name if name != "none" else (
         RANKING_WHEN_NONE if RANKING_WHEN_NONE in scores else next(iter(scores))
     )
+    if name == "none" and settled is not None:
+        alpha = alpha_removing_only(scores[scored_by], settled)
     table = [
         {
             "detector": detector,
@@ -479,7 +531,8 @@ def auto(
         "n_anchor": len(anchor),
         "n_validation": len(validation),
         "refits": len(masks),
-        "tolerance_scale": scores.tolerance_scale,
+        "tolerance_scale": scale,
+        "n_contradicted": 0 if settled is None else int(settled.sum()),
         "n_negative": int((scores[scored_by] < 0).sum()),
         "seconds": {"total": time.perf_counter() - start},
     }

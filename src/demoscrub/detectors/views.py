@@ -108,6 +108,14 @@ def agreement_scores(actions: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray
     return tolerance - d, tolerance
 
 
+def contradictions(agreement: np.ndarray, tolerance: float, codes: np.ndarray) -> np.ndarray:
+    """Rows [N] whose action contradicts their moment: where the views agree exactly (``tolerance``
+    0), a view of a moment of three or more whose action is off the moment's median records an
+    action the moment did not have. With two views the median cannot say which one is wrong."""
+    views_of_moment = np.bincount(codes)[codes]
+    return (agreement < 0) & (views_of_moment >= 3) & (tolerance == 0)
+
+
 def moment_scores(losses: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, float]:
     """(tau_mo - the median held-out loss of each row's moment, tau_mo)."""
     medians = moment_median(losses, codes)

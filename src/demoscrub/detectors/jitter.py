@@ -1,0 +1,145 @@
+"""Careless operators: whole episodes recorded with noise from one frame to the next.
+
+A careless operator's every angle is off by a large error that changes from frame to frame. Each
+row's loss is only somewhat high, within the spread of hard but correct rows (on the benchmark's
+small real-motion ``mocap`` sets, AUROC 0.92 for the held-out loss), but the episode's trajectory is
+rough where a person's recorded motion is smooth. With p_t the policy's action for frame t and
+r_t = a_t - p_t, the deviation of a frame's residual from its neighbours',
+
+    e_t = r_t - (r_{t-1} + r_{t+1}) / 2        (r_t - r_{t+-1} at an episode's ends)
+
+cancels what changes slowly over a few frames (a correct demonstrator's steady error, the
+policy's own error on a hard pose, an offset) and keeps the frame's own noise: noise of variance
+s^2 independent between frames gives Var e_t = 1.5 s^2 (2 s^2 at the ends). Each action's e is
+scaled to the noise, u_t = e_t / sqrt(1.5) (sqrt(2) at the ends), and divided by the robust
+spread of its u over all rows; a frame's jitter is j_t = mean_k (u_tk / spread_k)^2 (1 on average
+for noise alike on every frame), and an episode's J is the median of its frames' (one glitch in
+an episode does not raise it). Then
+
+    score_n = tau_J - J_{episode(n)}
+
+tau_J is the outlier tolerance of the episodes' J by the 97.5 % rule on the log scale (as
+``cv-episode``'s, :mod:`demoscrub.detectors.pooled`), with the centre and spread taken from the
+shortest half of the log J (Rousseeuw's SHORTH: the middle of the shortest interval holding half
+the episodes, and its half-width over 0.674), not from the median and MAD: careless episodes all
+lie on one side, and where a third of the episodes are careless the median and MAD move so far
+toward them that none is beyond tolerance, while the shortest half stays among the correct ones.
+
+It needs the rows of an episode in time order, as :mod:`demoscrub.detectors.temporal` does; where
+a moment has several camera views the frames are the moments (their median action and mean
+prediction), and every view gets its moment's score. Episodes of one frame say nothing (score 0).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.special import ndtri
+
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.base import Scores
+from demoscrub.detectors.pooled import MAD_TO_STD
+from demoscrub.detectors.residual import OUTLIER_QUANTILE
+from demoscrub.detectors.temporal import applies
+from demoscrub.detectors.views import moments, per_moment
+from demoscrub.errors import DemoscrubError
+from demoscrub.policies.io import TrainedPolicy
+
+#: The half-width of the shortest half of a normal sample, in standard deviations.
+SHORTH_TO_STD = 1 / float(ndtri(0.75))
+
+
+@dataclass(frozen=True)
+class JitterOptions:
+    """``jitter`` has no options: its score makes no choice."""
+
+
+def frame_jitter(actions: np.ndarray, predictions: np.ndarray,
+                 episodes: np.ndarray) -> np.ndarray:
+    """j_t of every row (module docstring), NaN in an episode of one frame; the rows of an
+    episode in time order."""
+    codes, _ = pd.factorize(np.asarray(episodes))
+    residual = actions - predictions
+    n = len(codes)
+    earlier = np.r_[False, codes[1:] == codes[:-1]]
+    later = np.r_[codes[:-1] == codes[1:], False]
+    before = residual[np.maximum(np.arange(n) - 1, 0)]
+    after = residual[np.minimum(np.arange(n) + 1, n - 1)]
+    neighbours = np.where((earlier & later)[:, None], (before + after) / 2,
+                          np.where(earlier[:, None], before, after))
+    framed = earlier | later
+    if not framed.any():
+        return np.full(n, np.nan)
+    variance = np.where(earlier & later, 1.5, 2.0)  # of the deviation, per unit noise variance
+    noise = np.where(framed[:, None], residual - neighbours, np.nan) / np.sqrt(variance)[:, None]
+    spread = MAD_TO_STD * np.nanmedian(np.abs(noise - np.nanmedian(noise, axis=0)), axis=0)
+    spread = np.where(spread > 1e-12, spread, 1.0)
+    return ((noise / spread) ** 2).mean(axis=1)
+
+
+def shorth_tolerance(values: np.ndarray, quantile: float = OUTLIER_QUANTILE) -> float:
+    """exp(centre + z_quantile * spread) of the shortest half of log ``values`` (module
+    docstring); the values themselves with fewer than two."""
+    logs = np.sort(np.log(np.maximum(values, np.finfo(float).tiny)))
+    n = len(logs)
+    if n < 2:
+        return float(np.exp(logs.max())) if n else 0.0
+    h = n // 2 + 1
+    widths = logs[h - 1:] - logs[: n - h + 1]
+    i = int(np.argmin(widths))
+    centre = (logs[i] + logs[i + h - 1]) / 2
+    return float(np.exp(centre + ndtri(quantile) * SHORTH_TO_STD * widths[i] / 2))
+
+
+def episode_jitter(actions: np.ndarray, predictions: np.ndarray,
+                   episodes: np.ndarray) -> tuple[np.ndarray, float]:
+    """(tau_J - J of each row's episode, 0 for an episode of one frame; tau_J)."""
+    codes, _ = pd.factorize(np.asarray(episodes))
+    per_episode = pd.Series(frame_jitter(actions, predictions, episodes)).groupby(codes).median()
+    measured = per_episode.to_numpy()
+    tolerance = shorth_tolerance(measured[~np.isnan(measured)])
+    return np.nan_to_num(tolerance - measured, nan=0.0)[codes], tolerance
+
+
+def jitter_scores(demos: DemoSet, predictions: np.ndarray) -> tuple[np.ndarray, float]:
+    """:func:`episode_jitter` of ``demos``' rows, or of its moments when a moment has several
+    views (module docstring)."""
+    codes = moments(demos)
+    if codes is None:
+        return episode_jitter(demos.actions, predictions, demos.episodes)
+    _, first = np.unique(codes, return_index=True)
+    scores, tolerance = episode_jitter(
+        per_moment(demos.actions, codes), per_moment(predictions, codes, "mean"),
+        np.asarray(demos.episodes)[first],
+    )
+    return scores[codes], tolerance
+
+
+def jitter(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    options: JitterOptions | None = None,
+    *,
+    seed: int = 0,
+    quiet: bool = True,
+) -> Scores:
+    """tau_J - J (module docstring) from the policy's own predictions; the reference set is only
+    matched to the training set, and no random choice is made."""
+    train.check_compatible(reference)
+    if not applies(train):
+        raise DemoscrubError(
+            f"{train.source}: --detector jitter needs episodes of more than one frame (an "
+            "episode column, or a format that has episodes)"
+        )
+    start = time.perf_counter()
+    scores, tolerance = jitter_scores(train, policy.predict(train.states, filtered=False))
+    return Scores(scores, {
+        "tolerance": tolerance,
+        "n_negative": int((scores < 0).sum()),
+        "n_train": len(train),
+        "seconds": {"total": time.perf_counter() - start},
+    })

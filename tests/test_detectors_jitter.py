@@ -1,0 +1,121 @@
+"""The careless-operator detector: episodes rough from frame to frame are flagged, whole."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.special import ndtri
+
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.jitter import (
+    SHORTH_TO_STD,
+    episode_jitter,
+    frame_jitter,
+    jitter,
+    jitter_scores,
+    shorth_tolerance,
+)
+from demoscrub.detectors.pooled import episode_tolerance
+from demoscrub.errors import DemoscrubError
+
+
+def smooth_episodes(n_episodes: int = 60, frames: int = 10, careless=(), seed: int = 0):
+    """Predictions moving smoothly over each episode; actions off them by a demonstrator's steady
+    error and small noise, or by large noise in the ``careless`` episodes."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)[None, :, None]
+    phase, speed = rng.uniform(0, 6, (n_episodes, 1, 4)), rng.uniform(0.2, 0.5, (n_episodes, 1, 4))
+    predictions = np.sin(phase + speed * t).reshape(-1, 4)
+    episodes = np.repeat(np.arange(n_episodes), frames)
+    noise = np.where(np.isin(episodes, careless), 0.35, rng.uniform(0.04, 0.12, n_episodes)[
+        episodes])
+    steady = rng.normal(0, 0.1, (n_episodes, 4))[episodes]
+    actions = predictions + steady + noise[:, None] * rng.standard_normal(predictions.shape)
+    return actions, predictions, episodes
+
+
+def test_the_frame_jitter_is_the_deviation_from_the_neighbours_in_closed_form():
+    residual = np.array([[0.0, 1.0], [2.0, 1.0], [1.0, 4.0], [3.0, 0.0], [1.0, 1.0], [5.0, 2.0]])
+    episodes = np.array([0, 0, 0, 1, 1, 2])
+    deviation = np.array([residual[0] - residual[1], residual[1] - (residual[0] + residual[2]) / 2,
+                          residual[2] - residual[1], residual[3] - residual[4],
+                          residual[4] - residual[3]])
+    noise = deviation / np.sqrt([2, 1.5, 2, 2, 2])[:, None]
+    spread = 1.4826 * np.median(np.abs(noise - np.median(noise, 0)), 0)
+    expected = ((noise / spread) ** 2).mean(1)
+    got = frame_jitter(residual, np.zeros_like(residual), episodes)
+    np.testing.assert_allclose(got[:5], expected)
+    assert np.isnan(got[5])  # an episode of one frame
+
+
+def test_a_steady_error_of_an_episode_changes_no_jitter():
+    actions, predictions, episodes = smooth_episodes()
+    offset = np.random.default_rng(1).normal(0, 0.5, (60, 4))[episodes]
+    np.testing.assert_allclose(frame_jitter(actions + offset, predictions, episodes),
+                               frame_jitter(actions, predictions, episodes), atol=1e-12)
+
+
+def test_independent_noise_has_jitter_one():
+    rng = np.random.default_rng(2)
+    predictions = np.zeros((20000, 3))
+    actions = rng.normal(0, 0.3, predictions.shape)
+    j = frame_jitter(actions, predictions, np.repeat(np.arange(2000), 10))
+    assert abs(np.mean(j) - 1) < 0.05
+
+
+def test_the_shorth_tolerance_in_closed_form():
+    logs = np.array([0.0, 0.1, 0.2, 0.3, 5.0, 6.0, 7.0])
+    # Halves of 4 of 7: [0, 0.3] is the shortest, centre 0.15, half-width 0.15.
+    expected = np.exp(0.15 + ndtri(0.975) * SHORTH_TO_STD * 0.15)
+    np.testing.assert_allclose(shorth_tolerance(np.exp(logs)), expected)
+    np.testing.assert_allclose(SHORTH_TO_STD * ndtri(0.75), 1.0)
+
+
+def test_careless_episodes_and_only_they_are_flagged_whole():
+    careless = np.arange(6)
+    actions, predictions, episodes = smooth_episodes(careless=careless)
+    scores, _ = episode_jitter(actions, predictions, episodes)
+    np.testing.assert_array_equal(np.unique(episodes[scores < 0]), careless)
+    # Each row has its episode's score.
+    assert (pd.Series(scores).groupby(episodes).nunique() == 1).all()
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_with_a_third_careless_the_shortest_half_still_finds_them(seed):
+    """Why the shortest half: the median and MAD move toward contamination on one side."""
+    careless = np.arange(20)
+    actions, predictions, episodes = smooth_episodes(careless=careless, seed=seed)
+    scores, _ = episode_jitter(actions, predictions, episodes)
+    flagged = np.isin(np.arange(60), episodes[scores < 0])
+    assert not flagged[20:].any()
+    assert flagged[careless].mean() >= 0.75
+    per_episode = pd.Series(frame_jitter(actions, predictions, episodes)).groupby(
+        episodes).median().to_numpy()
+    median_rule = episode_tolerance(per_episode, np.arange(60))
+    assert (per_episode[careless] > median_rule).sum() < flagged[careless].sum()
+
+
+def test_one_glitch_in_an_episode_does_not_raise_it():
+    actions, predictions, episodes = smooth_episodes()
+    before, _ = episode_jitter(actions, predictions, episodes)
+    actions[35] += 2.0  # frame 5 of episode 3
+    after, _ = episode_jitter(actions, predictions, episodes)
+    assert after[35] > 0 and after[35] > 0.8 * before[35]
+
+
+def test_identical_views_of_every_frame_score_as_one_view():
+    actions, predictions, episodes = smooth_episodes(careless=[4, 9])
+    single, _ = episode_jitter(actions, predictions, episodes)
+    views = 3
+    demos = DemoSet(np.zeros((len(actions) * views, 1)), np.repeat(actions, views, axis=0),
+                    episodes=np.repeat(episodes, views),
+                    extra=pd.DataFrame({"frame": np.repeat(np.tile(np.arange(10), 60), views)}))
+    scores, _ = jitter_scores(demos, np.repeat(predictions, views, axis=0))
+    np.testing.assert_allclose(scores, np.repeat(single, views))
+
+
+def test_the_detector_needs_episodes_of_several_frames():
+    demos = DemoSet(np.zeros((6, 1)), np.zeros((6, 2)))
+    with pytest.raises(DemoscrubError, match="jitter needs episodes of more than one frame"):
+        jitter(None, demos, demos)
