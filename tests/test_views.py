@@ -192,8 +192,20 @@ def test_auto_weighs_the_view_candidates_only_where_moments_have_views():
     viewed = DemoSet(plain.states, plain.actions, episodes=np.arange(120) // 12, extra=frame)
     scores = candidate_scores(policy, viewed, ref, AutoOptions(), 0, True)
     assert {"views", "views+cv", "cv-moment"} <= set(scores)
-    np.testing.assert_array_equal(scores["views+cv"],
-                                  np.minimum(scores["views"], scores["cv-residual"]))
+    views_flag = scores["views"] < 0
+    np.testing.assert_array_equal(scores["views+cv"][views_flag], np.minimum(
+        scores["views"], scores["cv-residual"])[views_flag])
+    np.testing.assert_array_equal(scores["views+cv"][~views_flag],
+                                  scores["cv-residual"][~views_flag])
+
+
+def test_views_agreeing_exactly_leave_views_cv_the_residuals_slack():
+    """Where no view disagrees, views+cv is cv-residual: Algorithm 1 keeps its mild negatives."""
+    viewed, ref, _ = multi_view_sets(wrong_views=0)
+    policy, _ = fit_policy(viewed, "linear")
+    scores = candidate_scores(policy, viewed, ref, AutoOptions(), 0, True)
+    assert (scores["views"] == 0).all()
+    np.testing.assert_array_equal(scores["views+cv"], scores["cv-residual"])
 
 
 def test_only_a_view_off_an_exact_majority_of_three_or_more_is_a_contradiction():

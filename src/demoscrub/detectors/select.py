@@ -279,7 +279,10 @@ def candidate_scores(
         agreement, agreement_tolerance = agreement_scores(train.actions, codes)
         contradicted = contradictions(agreement, agreement_tolerance, codes)
         scores["views"] = agreement
-        scores["views+cv"] = np.minimum(agreement, row)  # both in units of the loss
+        # Both in units of the loss; where the views agree the row keeps its own score: views
+        # agreeing exactly have no slack (tau_v 0), and the minimum would leave Algorithm 1 no
+        # positive mass, so that it removed every row beyond the residual tolerance.
+        scores["views+cv"] = np.where(agreement < 0, np.minimum(agreement, row), row)
         scores["cv-moment"] = np.minimum(row, moment_scores(held.losses, codes)[0])
     if has_frames(train):
         predictions = policy.predict(train.states, filtered=False)
