@@ -16,7 +16,8 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
 
 Every rule is applied to the proposals of each candidate set of ``--subsets`` (``default``: the
 default candidates; ``with-cv-forest``: and the forest's ``cv-forest``, a default in session 8;
-``all``: and ``cv-forest+cv``), so one run compares the candidate sets on the same re-fits.
+``all``: and ``cv-forest+cv``; ``no-jitter``: the defaults without ``jitter`` and ``jitter+cv``,
+session 10's), so one run compares the candidate sets on the same re-fits.
 
 ``--tolerance gaussian`` scores the residual candidates with the chi-square rule alone, as
 `auto` did through session 9; the default widens it to the tail of the teacher's held-out losses
@@ -70,6 +71,7 @@ SUBSETS = {
     "with-cv-forest": (*DEFAULT_CANDIDATES, "cv-forest"),
     "all": CANDIDATES,
     "union": (*DEFAULT_CANDIDATES, *(f"{name}{GAUSSIAN}" for name in WITH_GAUSSIAN)),
+    "no-jitter": tuple(n for n in DEFAULT_CANDIDATES if n not in ("jitter", "jitter+cv")),
 }
 
 

@@ -844,6 +844,11 @@ def _choice_lines(d: dict) -> list[str]:
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
     ]
+    if d.get("rough_kept_rows"):
+        lines.append(f"  kept {d['rough_kept_rows']} rows of {d['rough_kept_episodes']} episodes "
+                     f"as rough from frame to frame as a careless operator's: removing them did "
+                     f"not earn its place on the held-out reference (--detector jitter removes "
+                     f"them)")
     scale = d.get("tolerance_scale", 1.0)
     if scale > 1.0:
         lines.append(f"  the teacher's held-out losses are {scale:.2f}x as heavy-tailed as the "

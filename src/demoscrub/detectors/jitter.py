@@ -21,9 +21,13 @@ an episode does not raise it). Then
 tau_J is the outlier tolerance of the episodes' J by the 97.5 % rule on the log scale (as
 ``cv-episode``'s, :mod:`demoscrub.detectors.pooled`), with the centre and spread taken from the
 shortest half of the log J (Rousseeuw's SHORTH: the middle of the shortest interval holding half
-the episodes, and its half-width over 0.674), not from the median and MAD: careless episodes all
-lie on one side, and where a third of the episodes are careless the median and MAD move so far
-toward them that none is beyond tolerance, while the shortest half stays among the correct ones.
+the episodes, and its half-width over 0.674, times Rousseeuw and Leroy's small-sample factor
+1 + 5 / (n - 1): the shortest of many windows is too short in a small sample, and without the
+factor 3-5 % of 20-40 correct episodes fell beyond the 97.5 % rule), not from the median and
+MAD: careless episodes all lie on one side, and where a third of the episodes are careless the
+median and MAD move so far toward them that none is beyond tolerance, while the shortest half
+stays among the correct ones. The price: the shortest half is a noisier estimate than the MAD
+(it converges as n^(-1/3)), so in some sets it puts a few more correct episodes beyond tau_J.
 
 It needs the rows of an episode in time order, as :mod:`demoscrub.detectors.temporal` does; where
 a moment has several camera views the frames are the moments (their median action and mean
@@ -81,8 +85,8 @@ def frame_jitter(actions: np.ndarray, predictions: np.ndarray,
 
 
 def shorth_tolerance(values: np.ndarray, quantile: float = OUTLIER_QUANTILE) -> float:
-    """exp(centre + z_quantile * spread) of the shortest half of log ``values`` (module
-    docstring); the values themselves with fewer than two."""
+    """exp(centre + z_quantile * spread) of the shortest half of log ``values``, with the
+    small-sample factor (module docstring); the largest value with fewer than two."""
     logs = np.sort(np.log(np.maximum(values, np.finfo(float).tiny)))
     n = len(logs)
     if n < 2:
@@ -91,7 +95,8 @@ def shorth_tolerance(values: np.ndarray, quantile: float = OUTLIER_QUANTILE) -> 
     widths = logs[h - 1:] - logs[: n - h + 1]
     i = int(np.argmin(widths))
     centre = (logs[i] + logs[i + h - 1]) / 2
-    return float(np.exp(centre + ndtri(quantile) * SHORTH_TO_STD * widths[i] / 2))
+    spread = SHORTH_TO_STD * (1 + 5 / (n - 1)) * widths[i] / 2
+    return float(np.exp(centre + ndtri(quantile) * spread))
 
 
 def episode_jitter(actions: np.ndarray, predictions: np.ndarray,

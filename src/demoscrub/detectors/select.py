@@ -197,11 +197,13 @@ class CandidateScores(dict):
     """Every candidate's scores by name, the ``tolerance_scale`` their loss tolerances were
     widened by (:func:`~demoscrub.detectors.residual.tail_scale`; 1 without validation rows) and
     the rows the camera views ``contradicted`` (:func:`~demoscrub.detectors.views.contradictions`;
-    None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores."""
+    None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores,
+    and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames)."""
 
     tolerance_scale: float = 1.0
     contradicted: np.ndarray | None = None
     agreement: np.ndarray | None = None
+    rough: np.ndarray | None = None
 
 
 def contradicted_first(values: np.ndarray, contradicted: np.ndarray,
@@ -274,7 +276,7 @@ def candidate_scores(
         # both as the share of their own tolerance, so that neither's units decide.
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
     codes = moments(train)
-    contradicted = None
+    contradicted = rough = None
     if codes is not None:
         agreement, agreement_tolerance = agreement_scores(train.actions, codes)
         contradicted = contradictions(agreement, agreement_tolerance, codes)
@@ -289,9 +291,9 @@ def candidate_scores(
         lag, _ = frame_lags(train, predictions)
         scores["temporal"] = lag
         scores["temporal+cv"] = np.minimum(lag / threshold(MAX_SHIFT), row / row_tolerance)
-        rough, rough_tolerance = jitter_scores(train, predictions)
-        scores["jitter"] = rough
-        scores["jitter+cv"] = np.minimum(rough / max(rough_tolerance, np.finfo(float).tiny),
+        jitter, rough_tolerance = jitter_scores(train, predictions)
+        scores["jitter"], rough = jitter, jitter < 0
+        scores["jitter+cv"] = np.minimum(jitter / max(rough_tolerance, np.finfo(float).tiny),
                                          row / row_tolerance)
     if {"cv-forest", "cv-forest+cv"} & set(options.candidates):
         forest = cv_forest(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
@@ -300,7 +302,7 @@ def candidate_scores(
             forest.score / forest.diagnostics["tolerance"], row / row_tolerance
         )
     chosen = CandidateScores({name: scores[name] for name in options.candidates if name in scores})
-    chosen.tolerance_scale = scale
+    chosen.tolerance_scale, chosen.rough = scale, rough
     if contradicted is not None and contradicted.any() and "views" in options.candidates:
         chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
@@ -456,6 +458,16 @@ def choose_gated(
     return choose(earned, removed, clusters)
 
 
+def _rough_kept(rough: np.ndarray | None, removed: np.ndarray, episodes) -> dict:
+    """How many ``rough`` rows (and their episodes) the chosen removal keeps: what a teacher
+    should hear of careless operators whose removal did not earn its place."""
+    if rough is None:
+        return {}
+    kept = rough & ~removed
+    return {"rough_kept_rows": int(kept.sum()),
+            "rough_kept_episodes": int(len(np.unique(np.asarray(episodes)[kept])))}
+
+
 def auto(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -492,7 +504,7 @@ def auto(
     scores = candidate_scores(policy, train, anchor, options, seed, quiet,
                               validation if options.outlier_rule == "teacher" else None)
     labels = train.labels(options.group_by) if options.group_by else None
-    scale = scores.tolerance_scale
+    scale, rough = scores.tolerance_scale, scores.rough
     settled = scores.contradicted if labels is None else None
     if settled is not None:  # the views prove these wrong: every proposal removes them
         scores = {name: contradicted_first(values, settled, scores.agreement)
@@ -536,6 +548,7 @@ def auto(
         "refits": len(masks),
         "tolerance_scale": scale,
         "n_contradicted": 0 if settled is None else int(settled.sum()),
+        **_rough_kept(rough, masks[chosen_key], train.episodes),
         "n_negative": int((scores[scored_by] < 0).sum()),
         "seconds": {"total": time.perf_counter() - start},
     }
