@@ -128,6 +128,11 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     anchor, validation = split_reference(bench.reference, options.validation_share, seed)
     scores = candidate_scores(base, train, anchor, options, seed, quiet=True,
                               validation=validation if tolerance != "gaussian" else None)
+    if scores.contradicted is not None:
+        raise SystemExit(f"{regime} {'+'.join(errors)} {share}: {int(scores.contradicted.sum())} "
+                         "rows contradict their moment's other views, which `auto` removes in "
+                         "every proposal; this study's rules do not model that: use "
+                         "error_kinds.py --detectors auto for such sets")
     if tolerance == "both":  # the chi-square rule's proposals beside the teacher's, renamed
         plain = candidate_scores(base, train, anchor, options, seed, quiet=True)
         scores |= {f"{name}{GAUSSIAN}": plain[name] for name in WITH_GAUSSIAN if name in plain}
