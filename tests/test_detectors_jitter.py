@@ -49,6 +49,15 @@ def test_the_frame_jitter_is_the_deviation_from_the_neighbours_in_closed_form():
     assert np.isnan(got[5])  # an episode of one frame
 
 
+def test_episodes_interleaved_in_the_table_score_as_if_apart():
+    actions, predictions, episodes = smooth_episodes(careless=[2, 7])
+    # Rows dealt round-robin over the episodes, each episode's frames still in time order.
+    order = np.argsort(np.tile(np.arange(10), 60), kind="stable")
+    apart, _ = episode_jitter(actions, predictions, episodes)
+    mixed, _ = episode_jitter(actions[order], predictions[order], episodes[order])
+    np.testing.assert_allclose(mixed, apart[order])
+
+
 def test_a_steady_error_of_an_episode_changes_no_jitter():
     actions, predictions, episodes = smooth_episodes()
     offset = np.random.default_rng(1).normal(0, 0.5, (60, 4))[episodes]

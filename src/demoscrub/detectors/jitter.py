@@ -64,9 +64,15 @@ class JitterOptions:
 def frame_jitter(actions: np.ndarray, predictions: np.ndarray,
                  episodes: np.ndarray) -> np.ndarray:
     """j_t of every row (module docstring), NaN in an episode of one frame; the rows of an
-    episode in time order."""
+    episode in time order, other episodes' rows between them or not."""
     codes, _ = pd.factorize(np.asarray(episodes))
-    residual = actions - predictions
+    order = np.argsort(codes, kind="stable")
+    jitter = np.empty(len(codes))
+    jitter[order] = _sorted_jitter(actions[order] - predictions[order], codes[order])
+    return jitter
+
+
+def _sorted_jitter(residual: np.ndarray, codes: np.ndarray) -> np.ndarray:
     n = len(codes)
     earlier = np.r_[False, codes[1:] == codes[:-1]]
     later = np.r_[codes[:-1] == codes[1:], False]
