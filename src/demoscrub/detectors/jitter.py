@@ -47,9 +47,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores
 from demoscrub.detectors.pooled import MAD_TO_STD
 from demoscrub.detectors.residual import OUTLIER_QUANTILE
-from demoscrub.detectors.temporal import applies
-from demoscrub.detectors.views import moments, per_moment
-from demoscrub.errors import DemoscrubError
+from demoscrub.detectors.temporal import moment_frames, require_frames
 from demoscrub.policies.io import TrainedPolicy
 
 #: The half-width of the shortest half of a normal sample, in standard deviations.
@@ -116,16 +114,10 @@ def episode_jitter(actions: np.ndarray, predictions: np.ndarray,
 
 
 def jitter_scores(demos: DemoSet, predictions: np.ndarray) -> tuple[np.ndarray, float]:
-    """:func:`episode_jitter` of ``demos``' rows, or of its moments when a moment has several
-    views (module docstring)."""
-    codes = moments(demos)
-    if codes is None:
-        return episode_jitter(demos.actions, predictions, demos.episodes)
-    _, first = np.unique(codes, return_index=True)
-    scores, tolerance = episode_jitter(
-        per_moment(demos.actions, codes), per_moment(predictions, codes, "mean"),
-        np.asarray(demos.episodes)[first],
-    )
+    """:func:`episode_jitter` of ``demos``' frames, its rows or its moments when a moment has
+    several views (:func:`~demoscrub.detectors.temporal.moment_frames`), given to every row."""
+    actions, predicted, episodes, codes = moment_frames(demos, predictions)
+    scores, tolerance = episode_jitter(actions, predicted, episodes)
     return scores[codes], tolerance
 
 
@@ -141,11 +133,7 @@ def jitter(
     """tau_J - J (module docstring) from the policy's own predictions; the reference set is only
     matched to the training set, and no random choice is made."""
     train.check_compatible(reference)
-    if not applies(train):
-        raise DemoscrubError(
-            f"{train.source}: --detector jitter needs episodes of more than one frame (an "
-            "episode column, or a format that has episodes)"
-        )
+    require_frames(train, "jitter")
     start = time.perf_counter()
     scores, tolerance = jitter_scores(train, policy.predict(train.states, filtered=False))
     return Scores(scores, {

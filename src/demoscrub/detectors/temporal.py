@@ -129,19 +129,35 @@ def lag_scores(
     return scores, shifts
 
 
+def require_frames(train: DemoSet, name: str) -> None:
+    """Refuse ``--detector name`` on a set without episodes of several frames."""
+    if not applies(train):
+        raise DemoscrubError(
+            f"{train.source}: --detector {name} needs episodes of more than one frame (an "
+            "episode column, or a format that has episodes)"
+        )
+
+
+def moment_frames(
+    demos: DemoSet, predictions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(actions, predictions, episodes, codes) of the frames: ``demos``' rows (codes the
+    identity), or its moments when a moment has several views, each moment's median recorded
+    action and mean prediction (codes: every row's moment)."""
+    codes = moments(demos)
+    if codes is None:
+        return demos.actions, predictions, np.asarray(demos.episodes), np.arange(len(demos))
+    _, first = np.unique(codes, return_index=True)
+    return (per_moment(demos.actions, codes), per_moment(predictions, codes, "mean"),
+            np.asarray(demos.episodes)[first], codes)
+
+
 def frame_lags(
     demos: DemoSet, predictions: np.ndarray, max_shift: int = MAX_SHIFT, window: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`lag_scores` of ``demos``' rows, or of its moments when a moment has several views
-    (module docstring)."""
-    codes = moments(demos)
-    if codes is None:
-        return lag_scores(demos.actions, predictions, demos.episodes, max_shift, window)
-    _, first = np.unique(codes, return_index=True)
-    scores, shifts = lag_scores(
-        per_moment(demos.actions, codes), per_moment(predictions, codes, "mean"),
-        np.asarray(demos.episodes)[first], max_shift, window,
-    )
+    """:func:`lag_scores` of ``demos``' frames (:func:`moment_frames`), given to every row."""
+    actions, predicted, episodes, codes = moment_frames(demos, predictions)
+    scores, shifts = lag_scores(actions, predicted, episodes, max_shift, window)
     return scores[codes], shifts[codes]
 
 
@@ -158,11 +174,7 @@ def temporal(
     matched to the training set, and no random choice is made."""
     options = options or TemporalOptions()
     train.check_compatible(reference)
-    if not applies(train):
-        raise DemoscrubError(
-            f"{train.source}: --detector temporal needs episodes of more than one frame (an "
-            "episode column, or a format that has episodes)"
-        )
+    require_frames(train, "temporal")
     start = time.perf_counter()
     predictions = policy.predict(train.states, filtered=False)
     scores, shifts = frame_lags(train, predictions, options.max_shift, options.window)
