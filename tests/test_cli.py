@@ -72,6 +72,20 @@ def test_default_detector_ranks_the_misleading_first(files):
     assert np.isin(worst, bad).mean() >= 0.85
 
 
+def test_influence_says_what_auto_chose_as_clean_does(files):
+    d, _ = files
+    args = (d / "train.csv", d / "ref.csv", "--policy", "linear", "--seed", "1")
+    scored = run("influence", *args, "--out", d / "scores.csv")
+    cleaned = run("clean", *args, "--out", d / "kept.csv")
+    assert scored.exit_code == 0 and cleaned.exit_code == 0, scored.output + cleaned.output
+
+    def choice(output):  # the seconds taken aside
+        return [line.split(" re-fits in ")[0] for line in output.splitlines()
+                if line.startswith(("auto: chose", "  validation loss"))]
+
+    assert len(choice(scored.output)) == 2 and choice(scored.output) == choice(cleaned.output)
+
+
 def test_influence_options_are_refused_with_a_detector_that_ignores_them(files):
     d, _ = files
     result = run("influence", d / "train.csv", d / "ref.csv", "--policy", "linear",

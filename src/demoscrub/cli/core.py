@@ -515,6 +515,7 @@ def influence(
             _derivation_line(report, detector),
             f"{detector} scores of {len(data)} demonstrations against {len(reference)} reference "
             f"demonstrations: {negative} negative",
+            *_choice_lines(result.diagnostics),
             _diagnostics_line(result.diagnostics),
             f"wrote {out}" + (f" and {episodes_csv}" if episodes_csv else ""),
         ],
