@@ -47,7 +47,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores
 from demoscrub.detectors.pooled import MAD_TO_STD
 from demoscrub.detectors.residual import OUTLIER_QUANTILE
-from demoscrub.detectors.temporal import moment_frames, require_frames
+from demoscrub.detectors.temporal import moment_frames, require_frames, shifted
 from demoscrub.policies.io import TrainedPolicy
 
 #: The half-width of the shortest half of a normal sample, in standard deviations.
@@ -72,10 +72,8 @@ def frame_jitter(actions: np.ndarray, predictions: np.ndarray,
 
 def _sorted_jitter(residual: np.ndarray, codes: np.ndarray) -> np.ndarray:
     n = len(codes)
-    earlier = np.r_[False, codes[1:] == codes[:-1]]
-    later = np.r_[codes[:-1] == codes[1:], False]
-    before = residual[np.maximum(np.arange(n) - 1, 0)]
-    after = residual[np.minimum(np.arange(n) + 1, n - 1)]
+    before, earlier = shifted(residual, codes, -1)
+    after, later = shifted(residual, codes, 1)
     neighbours = np.where((earlier & later)[:, None], (before + after) / 2,
                           np.where(earlier[:, None], before, after))
     framed = earlier | later

@@ -317,10 +317,9 @@ def propose(
     the (detector, alpha) pairs proposing it, and its mask. A removal of every row is no
     proposal."""
     nothing = np.zeros(n, dtype=bool) if settled is None else settled.copy()
-    proposals: dict[tuple, list[tuple[str, float]]] = {
-        tuple(np.flatnonzero(nothing)): [("none", 1.0)]
-    }
-    masks: dict[tuple, np.ndarray] = {tuple(np.flatnonzero(nothing)): nothing}
+    key = tuple(np.flatnonzero(nothing))
+    proposals: dict[tuple, list[tuple[str, float]]] = {key: [("none", 1.0)]}
+    masks: dict[tuple, np.ndarray] = {key: nothing}
     for name, values in scores.items():
         for alpha in alphas:
             mask = removal(values, alpha, labels)

@@ -73,7 +73,7 @@ def threshold(max_shift: int) -> float:
     return float(ndtri(1 - (1 - OUTLIER_QUANTILE) / (2 * max_shift)))
 
 
-def _shifted(values: np.ndarray, codes: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+def shifted(values: np.ndarray, codes: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
     """(values of the row d rows later, whether it is of the same episode), for rows sorted by
     episode."""
     n = len(values)
@@ -107,13 +107,13 @@ def lag_scores(
     best_ratio = np.zeros(len(codes))
     half = window // 2
     for d in (*range(-max_shift, 0), *range(1, max_shift + 1)):
-        later, valid = _shifted(predicted, codes, d)
+        later, valid = shifted(predicted, codes, d)
         motion = np.where(valid[:, None], later - predicted, 0.0)
         dot, squared = (residual * motion).sum(1), (motion**2).sum(1)
         dot_sum, squared_sum = dot.copy(), squared.copy()
         for o in (*range(-half, 0), *range(1, half + 1)):
-            dot_o, same = _shifted(dot, codes, o)
-            squared_o, _ = _shifted(squared, codes, o)
+            dot_o, same = shifted(dot, codes, o)
+            squared_o, _ = shifted(squared, codes, o)
             dot_sum += np.where(same, dot_o, 0.0)
             squared_sum += np.where(same, squared_o, 0.0)
         length = np.sqrt(squared_sum)
