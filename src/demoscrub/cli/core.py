@@ -166,6 +166,14 @@ def influence_options(f):
         "rows fitted as well as the teacher's are kept; gaussian takes the chi-square rule "
         "alone, and removes hard rows too where that helps the policy.",
     )(f)
+    f = click.option(
+        "--rounds",
+        type=click.IntRange(min=1),
+        default=None,
+        help="--detector auto: the most rounds of choosing again on what a choice keeps, the "
+        "policy re-fitted without the removed rows, while a round earns its removal "
+        "(default 3; 1 chooses once).",
+    )(f)
     return f
 
 
@@ -180,6 +188,7 @@ DETECTOR_OPTIONS = {
     "refits": "refits",
     "candidates": "candidates",
     "outlier_rule": "outlier_rule",
+    "rounds": "rounds",
 }
 
 
@@ -445,6 +454,7 @@ def influence(
     refits,
     candidates,
     outlier_rule,
+    rounds,
     seed,
     as_json,
     quiet,
@@ -685,6 +695,7 @@ def clean(
     refits,
     candidates,
     outlier_rule,
+    rounds,
     seed,
     as_json,
     quiet,
@@ -810,7 +821,9 @@ def clean(
             *_choice_lines(outcome.scores.diagnostics),
             f"{outcome.scores.diagnostics.get('scored_by', detector)} scores: negative proportion "
             f"r = {h.r_before:.4f} before, {h.r_after:.4f} after (alpha = {outcome.alpha:g})"
-            + (" with the teacher's verdicts" if decisions is not None else ""),
+            + (" with the teacher's verdicts" if decisions is not None else "")
+            + (", the rows of earlier rounds put first"
+               if _removing_rounds(outcome.scores.diagnostics) > 1 else ""),
             f"removed {len(h.removed)} of {h.n_total} {unit} ({n_removed_rows} rows); "
             f"kept {int(outcome.kept_rows.sum())}",
             *verdict_lines,
@@ -828,9 +841,12 @@ def _choice_lines(d: dict) -> list[str]:
     none = next(c for c in d["candidates"] if c["detector"] == "none")
     contradicted = d.get("n_contradicted", 0)
     beyond = f" beyond the {contradicted} contradicted rows" if contradicted else ""
+    rounds = d.get("rounds", [])
+    first = rounds[0] if rounds else {"chosen": d["chosen"], "alpha": d["alpha"],
+                                      "n_removed": d["n_removed_chosen"]}
     chose = (
-        f"to remove nothing{beyond} (rows ranked by {d['scored_by']})" if d["chosen"] == "none"
-        else f"{d['chosen']} at alpha {d['alpha']:g} ({d['n_removed_chosen']} rows)"
+        f"to remove nothing{beyond} (rows ranked by {d['scored_by']})" if first["chosen"] == "none"
+        else f"{first['chosen']} at alpha {first['alpha']:g} ({first['n_removed']} rows)"
     )
     lines = [
         f"auto: chose {chose} on {d['n_validation']} held-out reference demonstrations, "
@@ -844,6 +860,7 @@ def _choice_lines(d: dict) -> list[str]:
         f"  validation loss: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
+        *_round_lines(d, rounds),
     ]
     if d.get("rough_kept_rows"):
         lines.append(f"  kept {d['rough_kept_rows']} rows of {d['rough_kept_episodes']} episodes "
@@ -855,6 +872,33 @@ def _choice_lines(d: dict) -> list[str]:
         lines.append(f"  the teacher's held-out losses are {scale:.2f}x as heavy-tailed as the "
                      f"chi-square rule assumes: the residual tolerances were widened by it "
                      f"(--outlier-rule gaussian keeps the rule)")
+    return lines
+
+
+def _removing_rounds(d: dict) -> int:
+    """How many of auto's rounds removed something."""
+    return sum(r["chosen"] != "none" for r in d.get("rounds", []))
+
+
+def _round_lines(d: dict, rounds: list[dict]) -> list[str]:
+    """What the rounds after the first chose, and why they stopped."""
+    lines = []
+    for number, later in enumerate(rounds[1:], start=2):
+        losses = (f"validation loss {later['validation_loss_none']:.6g} removing nothing more, "
+                  f"{later['validation_loss_chosen']:.6g} chosen")
+        if later["chosen"] == "none":
+            lines.append(f"  round {number}, the policy re-fitted without them: no removal "
+                         f"beat removing nothing more beyond chance ({later['refits']} re-fits)"
+                         f": stopped")
+        else:
+            lines.append(f"  round {number}, the policy re-fitted without them: "
+                         f"{later['chosen']} at alpha {later['alpha']:g} "
+                         f"({later['n_removed']} more rows; {losses})")
+    if len(rounds) > 1:
+        if rounds[-1]["chosen"] != "none":
+            lines.append(f"  stopped at the most rounds, {len(rounds)} (--rounds)")
+        lines.append(f"  {d['n_removed_chosen']} rows removed in all; the rest are ranked by "
+                     f"{d['scored_by']}, as the last removing round scored them")
     return lines
 
 

@@ -146,6 +146,7 @@ def review(
     neighbours,
     candidates,
     outlier_rule,
+    rounds,
     seed,
     as_json,
     quiet,

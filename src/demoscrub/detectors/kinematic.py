@@ -230,7 +230,11 @@ def misfit(states: np.ndarray, angles: np.ndarray, iterations: int = 40) -> np.n
 
 def kinematic_scores(states: np.ndarray, actions: np.ndarray, iterations: int = 40):
     """(tau_k - e_n^2 for every demonstration, tau_k)."""
-    squared = misfit(states, actions, iterations) ** 2
+    return scores_of_misfit(misfit(states, actions, iterations) ** 2)
+
+
+def scores_of_misfit(squared: np.ndarray) -> tuple[np.ndarray, float]:
+    """(tau_k - e_n^2, tau_k) from the squared misfits e_n^2 of the demonstrations judged."""
     tolerance = outlier_tolerance(squared, RESIDUAL_DOF)
     return tolerance - squared, tolerance
 

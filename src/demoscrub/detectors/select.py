@@ -39,6 +39,14 @@ nothing fitted to any benchmark:
    of one episode err together, and on the benchmark's small clean ``sessions`` set (seed 0) a
    re-fit without 2 random demonstrations moved the validation loss by 1-3 row-level standard
    errors.
+5. A policy derived with many misleading demonstrations fits some of them well (a network
+   memorises them), so one choice finds only part of them. While a choice removes something,
+   and up to ``rounds`` rounds (3 by default), the choice is made again on the rows it keeps,
+   with its re-fitted policy as theta_hat and the same reference split: a new cross-validation,
+   new proposals, new re-fits. A later round is one more look at the same validation rows, so
+   it must beat removing nothing more beyond chance (:func:`choose_gated`: by the one-sided
+   Bonferroni bound over its proposals); a clean set, or one whose errors are gone, stops there
+   with probability at least 0.95. A first round that removes nothing costs no second one.
 
 :func:`choose_gated` and :func:`choose_confirmed` are stricter rules, judged against this one by
 ``benchmarks/auto_choice.py`` and not taken: they keep clean sets cleaner and give up part of the
@@ -48,7 +56,7 @@ policy's gain where errors are present (benchmarks/README.md, "How `auto` choose
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from statistics import NormalDist
 
 import numpy as np
@@ -65,7 +73,7 @@ from demoscrub.detectors.crossval import (
 )
 from demoscrub.detectors.forest import cv_forest
 from demoscrub.detectors.jitter import jitter_scores
-from demoscrub.detectors.kinematic import applies, kinematic_scores
+from demoscrub.detectors.kinematic import applies, misfit, scores_of_misfit
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import (
     demonstration_losses,
@@ -128,7 +136,9 @@ class AutoOptions:
     re-fit, ``group_by`` (``"episode"`` when whole episodes are removed), the cross-validation's
     ``folds``, the forward passes' ``batch_size`` and the ``workers`` re-fits run at once
     (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it) and the
-    ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`)."""
+    ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`), and the most
+    ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
+    11)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -139,6 +149,7 @@ class AutoOptions:
     batch_size: int = 8192
     workers: int | None = None
     outlier_rule: str = "teacher"
+    rounds: int = 3
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -157,6 +168,7 @@ class AutoOptions:
                 f"validation_share must lie in (0, 1), got {self.validation_share}"
             )
         positive("refit_max_iter", self.refit_max_iter)
+        positive("rounds", self.rounds)
         positive("batch_size", self.batch_size)
         if self.workers is not None:
             positive("workers", self.workers)
@@ -198,12 +210,14 @@ class CandidateScores(dict):
     widened by (:func:`~demoscrub.detectors.residual.tail_scale`; 1 without validation rows) and
     the rows the camera views ``contradicted`` (:func:`~demoscrub.detectors.views.contradictions`;
     None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores,
-    and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames)."""
+    and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames), and
+    the kinematic check's ``misfit_squared`` (None off the Nao layout)."""
 
     tolerance_scale: float = 1.0
     contradicted: np.ndarray | None = None
     agreement: np.ndarray | None = None
     rough: np.ndarray | None = None
+    misfit_squared: np.ndarray | None = None
 
 
 def contradicted_first(values: np.ndarray, contradicted: np.ndarray,
@@ -247,14 +261,21 @@ def candidate_scores(
     seed: int,
     quiet: bool,
     validation: DemoSet | None = None,
+    tolerance_scale: float | None = None,
+    misfit_squared: np.ndarray | None = None,
 ) -> CandidateScores:
     """Every candidate's scores, from one cross-validation against ``anchor``. With
     ``validation`` (reference demonstrations no fit sees), the loss tolerances of the residual
     candidates are widened to the tail the teacher's own held-out losses show
-    (:func:`teacher_tail`; module docstring, step 2)."""
+    (:func:`teacher_tail`; module docstring, step 2), or by ``tolerance_scale`` when given (a
+    later round's: the teacher's tail does not depend on the training set); the kinematic
+    check's squared misfits ``misfit_squared`` likewise (it needs no policy)."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
-    scale = teacher_tail(policy, anchor, validation, options, seed) if widen else 1.0
+    scale = 1.0 if not widen else (
+        teacher_tail(policy, anchor, validation, options, seed) if tolerance_scale is None
+        else tolerance_scale
+    )
     row_tolerance = scale * outlier_tolerance(held.losses[held.kept], train.action_dim)
     row = row_tolerance - held.losses
     residual, residual_tolerance = residual_scores(policy.module, train,
@@ -270,7 +291,9 @@ def candidate_scores(
         scores["cv-episode"] = pooled
         scores["cv-combined"] = np.minimum(row, pooled)
     if applies(train):
-        kinematic, tolerance = kinematic_scores(train.states, train.actions)
+        if misfit_squared is None:
+            misfit_squared = misfit(train.states, train.actions) ** 2
+        kinematic, tolerance = scores_of_misfit(misfit_squared)
         scores["kinematic"] = kinematic
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
@@ -303,6 +326,7 @@ def candidate_scores(
         )
     chosen = CandidateScores({name: scores[name] for name in options.candidates if name in scores})
     chosen.tolerance_scale, chosen.rough = scale, rough
+    chosen.misfit_squared = misfit_squared
     if contradicted is not None and contradicted.any() and "views" in options.candidates:
         chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
@@ -331,14 +355,15 @@ def propose(
     return proposals, masks
 
 
-def _validation_losses(policy, train, keep, validation, options, l2) -> np.ndarray:
+def _refit(policy, train, keep, validation, options, l2) -> tuple[np.ndarray, object]:
+    """(the validation losses, the model) of a policy re-fitted on the ``keep`` rows."""
     module, _ = refit_model(
         policy.module, train.states[keep], train.actions[keep], l2=l2,
         max_iter=options.refit_max_iter,
     )
     return demonstration_losses(
         module, validation.states, validation.actions, options.batch_size
-    )
+    ), module
 
 
 def standard_error(difference: np.ndarray, clusters: np.ndarray | None) -> float:
@@ -467,6 +492,127 @@ def _rough_kept(rough: np.ndarray | None, removed: np.ndarray, episodes) -> dict
             "rough_kept_episodes": int(len(np.unique(np.asarray(episodes)[kept])))}
 
 
+@dataclass
+class Round:
+    """One choice of ``auto`` on the ``rows`` [n] of the training set it was made on: the
+    candidates' ``scores`` there, every proposal (detector and alpha pairs, ``masks`` over the
+    rows, validation ``losses``, re-fitted ``models``), the ``chosen`` key, its detector ``name``
+    and ``alpha``, the ``settled`` rows every proposal removed and the ``rough`` ones, and
+    what a later round reuses: the ``tolerance_scale`` and the kinematic ``misfit_squared``."""
+
+    rows: np.ndarray
+    scores: dict
+    proposals: dict
+    masks: dict
+    losses: dict
+    models: dict
+    chosen: tuple
+    name: str
+    alpha: float
+    settled: np.ndarray | None
+    rough: np.ndarray | None
+    tolerance_scale: float
+    misfit_squared: np.ndarray | None
+
+    def reused(self, kept: np.ndarray) -> dict:
+        """What the next round, on the ``kept`` rows, takes over from this one."""
+        squared = self.misfit_squared
+        if squared is not None:
+            squared = squared[np.searchsorted(self.rows, kept)]
+        return {"tolerance_scale": self.tolerance_scale, "misfit_squared": squared}
+
+    @property
+    def removed(self) -> np.ndarray:
+        """The rows (of the whole training set) the chosen proposal removes."""
+        return self.rows[self.masks[self.chosen]]
+
+    def table(self) -> list[dict]:
+        """Every proposal's detector, alpha, rows removed and mean validation loss."""
+        return [
+            {"detector": detector, "alpha": a, "n_removed": int(self.masks[key].sum()),
+             "validation_loss": float(self.losses[key].mean())}
+            for key in self.masks
+            for detector, a in self.proposals[key]
+        ]
+
+    def summary(self) -> dict:
+        """What a teacher reads of the round: the choice, its size, the validation losses of
+        removing nothing more and of the choice, the re-fits."""
+        return {
+            "chosen": self.name, "alpha": self.alpha, "n_rows": len(self.rows),
+            "n_removed": int(self.masks[self.chosen].sum()), "refits": len(self.masks),
+            "validation_loss_none": float(self.losses[next(iter(self.masks))].mean()),
+            "validation_loss_chosen": float(self.losses[self.chosen].mean()),
+            "candidates": self.table(),
+        }
+
+
+def choice_round(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    rows: np.ndarray,
+    anchor: DemoSet,
+    validation: DemoSet,
+    options: AutoOptions,
+    seed: int,
+    quiet: bool,
+    reused: dict | None = None,
+    label: str = "choosing the detector (re-fits)",
+) -> Round:
+    """One choice (module docstring, steps 2-4) on the training ``rows`` (sorted) of ``train``,
+    the policy ``policy`` derived on them; with what an earlier round found ``reused``
+    (:meth:`Round.reused`) a later round, chosen by :func:`choose_gated`."""
+    demos = train.subset(rows)
+    scores = candidate_scores(policy, demos, anchor, options, seed, quiet,
+                              validation if options.outlier_rule == "teacher" else None,
+                              **(reused or {}))
+    labels = demos.labels(options.group_by) if options.group_by else None
+    scale, rough, squared = scores.tolerance_scale, scores.rough, scores.misfit_squared
+    settled = scores.contradicted if labels is None else None
+    if settled is not None:  # the views prove these wrong: every proposal removes them
+        scores = {name: contradicted_first(values, settled, scores.agreement)
+                  for name, values in scores.items()}
+    proposals, masks = propose(scores, options.alphas, labels, len(demos), settled)
+    l2 = policy_l2(policy)
+    with progress_bar(label, len(masks), quiet) as bar:
+        each = fit_all(
+            lambda mask: _refit(policy, demos, ~mask, validation, options, l2),
+            list(masks.values()), options.workers, done=bar.advance,
+        )
+    losses = {key: loss for key, (loss, _) in zip(masks, each, strict=True)}
+    models = {key: model for key, (_, model) in zip(masks, each, strict=True)}
+    removed = {key: int(mask.sum()) for key, mask in masks.items()}
+    rule = choose if reused is None else choose_gated
+    chosen = rule(losses, removed, validation_clusters(validation))
+    name, alpha = proposals[chosen][0]
+    return Round(rows, dict(scores), proposals, masks, losses, models, chosen, name, alpha,
+                 settled, rough, scale, squared)
+
+
+def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
+                  rows: np.ndarray) -> np.ndarray:
+    """Scores [n] for the whole training set: ``values`` on the ``rows`` the last round judged,
+    and below all of them the rows ``earlier`` rounds removed, round by round in the order
+    given, so that Algorithm 1 removes those first (:func:`contradicted_first`) and of the rest
+    what the last round's alpha removes on its rows alone."""
+    full = np.zeros(n)
+    full[rows] = values
+    order = np.concatenate(earlier)
+    settled = np.zeros(n, dtype=bool)
+    settled[order] = True
+    rank = np.zeros(n)
+    rank[order] = -np.arange(len(order), 0, -1, dtype=float)
+    return contradicted_first(full, settled, rank)
+
+
+def _removal_order(done: Round) -> np.ndarray:
+    """The rows a round removed, most negative first by its chosen detector's scores."""
+    mask = done.masks[done.chosen]
+    local = np.flatnonzero(mask)
+    values = done.scores[done.name][local]
+    return done.rows[local[np.argsort(values, kind="stable")]]
+
+
 def auto(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -479,9 +625,13 @@ def auto(
     """The chosen candidate's scores; ``diagnostics["chosen"]`` names it (``"none"`` when removing
     nothing is chosen, and the rows are then ranked by :data:`RANKING_WHEN_NONE`, named by
     ``diagnostics["scored_by"]``), ``diagnostics["alpha"]`` is the chosen alpha and
-    ``diagnostics["candidates"]`` every proposal's validation loss (module docstring). With fewer
-    than 2 x :data:`MIN_VALIDATION` reference demonstrations there is nothing to choose on:
-    ``cv-residual`` at the paper's alpha, with a warning."""
+    ``diagnostics["candidates"]`` every proposal's validation loss (module docstring). While a
+    round removes something, and up to ``options.rounds`` rounds, the choice is made again on
+    the rows it keeps, with the policy re-fitted without the removed ones
+    (``diagnostics["rounds"]``); the scores then put every row an earlier round removed below
+    the last removing round's scores of the rest. With fewer than 2 x :data:`MIN_VALIDATION`
+    reference demonstrations there is nothing to choose on: ``cv-residual`` at the paper's
+    alpha, with a warning."""
     options = options or AutoOptions()
     reference = train.check_compatible(reference)
     start = time.perf_counter()
@@ -500,55 +650,48 @@ def auto(
             ],
         }
         return fallback
-    scores = candidate_scores(policy, train, anchor, options, seed, quiet,
-                              validation if options.outlier_rule == "teacher" else None)
-    labels = train.labels(options.group_by) if options.group_by else None
-    scale, rough = scores.tolerance_scale, scores.rough
-    settled = scores.contradicted if labels is None else None
-    if settled is not None:  # the views prove these wrong: every proposal removes them
-        scores = {name: contradicted_first(values, settled, scores.agreement)
-                  for name, values in scores.items()}
-    proposals, masks = propose(scores, options.alphas, labels, len(train), settled)
-    l2 = policy_l2(policy)
-    with progress_bar("choosing the detector (re-fits)", len(masks), quiet) as bar:
-        each = fit_all(
-            lambda mask: _validation_losses(policy, train, ~mask, validation, options, l2),
-            list(masks.values()), options.workers, done=bar.advance,
-        )
-    losses = dict(zip(masks, each, strict=True))
-    removed = {key: int(mask.sum()) for key, mask in masks.items()}
-    chosen_key = choose(losses, removed, validation_clusters(validation))
-    name, alpha = proposals[chosen_key][0]
+    rounds = [choice_round(policy, train, np.arange(len(train)), anchor, validation, options,
+                           seed, quiet)]
+    while rounds[-1].name != "none" and len(rounds) < options.rounds:
+        last = rounds[-1]
+        kept = np.setdiff1d(last.rows, last.removed)
+        refitted = replace(policy, module=last.models[last.chosen])
+        rounds.append(choice_round(
+            refitted, train, kept, anchor, validation, options, seed, quiet,
+            last.reused(kept), f"round {len(rounds) + 1}: choosing again (re-fits)",
+        ))
+    removing = [r for r in rounds if r.name != "none"]
+    final = removing[-1] if removing else rounds[0]
+    name, alpha = final.name, final.alpha
     # Nothing earning its removal says nothing about which ranking is right: the rows are then
     # ranked by the held-out residual, the detector used when there is nothing to choose on.
     scored_by = name if name != "none" else (
-        RANKING_WHEN_NONE if RANKING_WHEN_NONE in scores else next(iter(scores))
+        RANKING_WHEN_NONE if RANKING_WHEN_NONE in final.scores else next(iter(final.scores))
     )
-    if name == "none" and settled is not None:
-        alpha = alpha_removing_only(scores[scored_by], settled)
-    table = [
-        {
-            "detector": detector,
-            "alpha": a,
-            "n_removed": removed[key],
-            "validation_loss": float(losses[key].mean()),
-        }
-        for key in masks
-        for detector, a in proposals[key]
-    ]
+    score = final.scores[scored_by]
+    if final is not rounds[0]:
+        earlier = [_removal_order(r) for r in removing[:-1]]
+        score = removed_first(score, earlier, len(train), final.rows)
+    elif name == "none" and final.settled is not None:
+        alpha = alpha_removing_only(score, final.settled)
+    judged = rounds[-1]
+    total_removed = sum(int(r.masks[r.chosen].sum()) for r in removing) if removing else int(
+        final.masks[final.chosen].sum())
     diagnostics = {
         "chosen": name,
         "scored_by": scored_by,
         "alpha": alpha,
-        "n_removed_chosen": removed[chosen_key],
-        "candidates": table,
+        "n_removed_chosen": total_removed,
+        "candidates": rounds[0].table(),
+        "rounds": [r.summary() for r in rounds],
         "n_anchor": len(anchor),
         "n_validation": len(validation),
-        "refits": len(masks),
-        "tolerance_scale": scale,
-        "n_contradicted": 0 if settled is None else int(settled.sum()),
-        **_rough_kept(rough, masks[chosen_key], train.episodes),
-        "n_negative": int((scores[scored_by] < 0).sum()),
+        "refits": sum(len(r.masks) for r in rounds),
+        "tolerance_scale": rounds[0].tolerance_scale,
+        "n_contradicted": sum(0 if r.settled is None else int(r.settled.sum()) for r in rounds),
+        **_rough_kept(judged.rough, judged.masks[judged.chosen],
+                      None if train.episodes is None else train.episodes[judged.rows]),
+        "n_negative": int((score < 0).sum()),
         "seconds": {"total": time.perf_counter() - start},
     }
-    return Scores(scores[scored_by], diagnostics)
+    return Scores(score, diagnostics)

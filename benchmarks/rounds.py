@@ -1,0 +1,133 @@
+"""`auto` choosing once against choosing again on what it keeps (``AutoOptions.rounds``), judged
+by the policy re-derived on what each keeps: per generated set (regime, error kinds, misleading
+share; clean sets at several seeds), the rows removed, the precision and recall of the removal,
+the test PCR before / after / oracle and the share of the PCR gap recovered, and what each round
+chose. Both run on the same sets, one after the other; test data is only read to judge.
+
+    .venv/bin/python benchmarks/rounds.py [--regimes sessions] [--kinds glitch mirror] [--csv f]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import pandas as pd
+from error_kinds import cell  # the sibling script (benchmarks/ is on the path when run)
+
+from demoscrub.atomic import atomic_path
+from demoscrub.detectors.select import AutoOptions, auto
+from demoscrub.experiments.generator import ERROR_KINDS, generate_benchmark
+from demoscrub.handling import algorithm1
+from demoscrub.metrics import gap_recovered, pcr
+from demoscrub.policies.fit import fit_policy
+
+LEAST_GAP = 2.0
+
+
+def judged(train, misleading, bench, policy_name, seed, options, before, oracle, base) -> dict:
+    """One `auto` run with ``options`` on ``train``, judged by the policy re-derived on what it
+    keeps."""
+    start = time.perf_counter()
+    scores = auto(base, train, bench.reference, options, seed=seed)
+    seconds = time.perf_counter() - start
+    d = scores.diagnostics
+    removed = np.zeros(len(train), dtype=bool)
+    removed[algorithm1(scores.score, d["alpha"]).removed] = True
+    after = before
+    if removed.any():
+        kept, _ = fit_policy(train.subset(~removed), policy_name, seed=seed)
+        after = pcr(kept.predict(bench.test.states), bench.test.actions)
+    hits = int((removed & misleading).sum())
+    return {
+        "rounds_chosen": " / ".join(f"{r['chosen']} {r['n_removed']}" for r in d["rounds"]),
+        "n_removed": int(removed.sum()),
+        "precision": hits / removed.sum() if removed.any() else None,
+        "recall": hits / misleading.sum() if misleading.any() else None,
+        "pcr_after": after,
+        "gap_recovered": gap_recovered(before, after, oracle, LEAST_GAP)
+        if misleading.any() else None,
+        "refits": d["refits"],
+        "seconds": seconds,
+    }
+
+
+def study_set(regime, errors, share, seed, policy_name, most_rounds) -> list[dict]:
+    bench = generate_benchmark(regime, small=True, seed=seed, errors=errors)
+    if share:
+        train = bench.corrupted[share]
+        misleading = bench.labels[share]["misleading"].to_numpy() == 1
+    else:
+        train, misleading = bench.clean, np.zeros(len(bench.clean), dtype=bool)
+    base, _ = fit_policy(train, policy_name, seed=seed)
+    before = pcr(base.predict(bench.test.states), bench.test.actions)
+    oracle = before
+    if misleading.any():
+        clean_policy, _ = fit_policy(train.subset(~misleading), policy_name, seed=seed)
+        oracle = pcr(clean_policy.predict(bench.test.states), bench.test.actions)
+    name = "+".join(errors) if len(errors) < len(ERROR_KINDS) else "all"
+    rows = []
+    for rounds in (1, most_rounds):
+        row = {"regime": regime, "errors": name if share else "clean", "share": share,
+               "seed": seed, "rounds": rounds, "n_train": len(train),
+               "n_misleading": int(misleading.sum()),
+               "pcr_before": before, "pcr_oracle": oracle}
+        row |= judged(train, misleading, bench, policy_name, seed, AutoOptions(rounds=rounds),
+                      before, oracle, base)
+        rows.append(row)
+        print("  ".join(f"{k}={cell(v)}" for k, v in row.items()), flush=True)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--regimes", nargs="+", default=["sessions"])
+    parser.add_argument("--kinds", nargs="+", default=list(ERROR_KINDS), choices=ERROR_KINDS)
+    parser.add_argument("--shares", nargs="+", type=float, default=[0.08, 0.32])
+    parser.add_argument("--clean-seeds", nargs="*", type=int, default=[0, 1, 2])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policy", default="nao-imitation")
+    parser.add_argument("--rounds", type=int, default=AutoOptions().rounds,
+                        help="the most rounds compared with choosing once")
+    parser.add_argument("--no-mixed", action="store_true")
+    parser.add_argument("--csv", help="write every row here")
+    args = parser.parse_args()
+    start = time.perf_counter()
+    sets = [((kind,), share, args.seed) for kind in args.kinds for share in args.shares]
+    if not args.no_mixed and len(args.kinds) > 1:
+        sets += [(tuple(args.kinds), share, args.seed) for share in args.shares]
+    sets += [(("glitch",), 0.0, seed) for seed in args.clean_seeds]
+    rows = []
+    for regime in args.regimes:
+        for errors, share, seed in sets:
+            rows += study_set(regime, errors, share, seed, args.policy, args.rounds)
+    table = pd.DataFrame(rows)
+    for column in ("precision", "recall", "gap_recovered"):
+        table[column] = pd.to_numeric(table[column])
+    summary = []
+    for (regime, rounds), group in table.groupby(["regime", "rounds"]):
+        clean = group[group["errors"] == "clean"]
+        errs = group[group["errors"] != "clean"]
+        lost = (clean["n_removed"] / clean["n_train"]).mean() if len(clean) else None
+        summary.append({
+            "regime": regime, "rounds": rounds,
+            "clean_lost": lost,
+            "precision_8": errs[errs["share"] == 0.08]["precision"].mean(),
+            "precision_32": errs[errs["share"] == 0.32]["precision"].mean(),
+            "recall_32": errs[errs["share"] == 0.32]["recall"].mean(),
+            "gap_32": errs[errs["share"] == 0.32]["gap_recovered"].mean(),
+            "gap_all": errs["gap_recovered"].mean(),
+            "refits": group["refits"].mean(),
+            "seconds": group["seconds"].mean(),
+        })
+    print()
+    print(pd.DataFrame(summary).to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    print(f"total {time.perf_counter() - start:.0f} s")
+    if args.csv:
+        with atomic_path(args.csv) as tmp:
+            table.to_csv(tmp, index=False)
+
+
+if __name__ == "__main__":
+    main()
