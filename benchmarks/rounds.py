@@ -41,7 +41,7 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
         after = pcr(kept.predict(bench.test.states), bench.test.actions)
     hits = int((removed & misleading).sum())
     return {
-        "rounds_chosen": " / ".join(f"{r['chosen']} {r['n_removed']}" for r in d["rounds"]),
+        "rounds_chosen": " / ".join(f"{r['chosen']} {r['n_removed']}" for r in d["choice_rounds"]),
         "n_removed": int(removed.sum()),
         "precision": hits / removed.sum() if removed.any() else None,
         "recall": hits / misleading.sum() if misleading.any() else None,

@@ -3,6 +3,7 @@ rows, while a later round beats removing nothing more beyond chance."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -36,7 +37,8 @@ def removed_by(scores) -> np.ndarray:
 def test_choosing_again_finds_what_the_memorising_policy_hid(memorised):
     train, _, bad, _, once, again = memorised
     first, rounds = removed_by(once), removed_by(again)
-    assert len(again.diagnostics["rounds"]) >= 2 and len(once.diagnostics["rounds"]) == 1
+    assert len(again.diagnostics["choice_rounds"]) >= 2
+    assert len(once.diagnostics["choice_rounds"]) == 1
     recall_once, recall = bad[first].sum() / bad.sum(), bad[rounds].sum() / bad.sum()
     assert recall >= 2 * recall_once and bad[rounds].mean() >= 0.8
 
@@ -46,12 +48,12 @@ def test_each_round_removes_before_the_next_and_the_rounds_add_up(memorised):
     d = again.diagnostics
     order = algorithm1(again.score, d["alpha"]).removed
     first = np.flatnonzero(removed_by(once))
-    assert d["rounds"][0] == once.diagnostics["rounds"][0]
-    assert len(order) == d["n_removed_chosen"] == sum(r["n_removed"] for r in d["rounds"])
+    assert d["choice_rounds"][0] == once.diagnostics["choice_rounds"][0]
+    assert len(order) == d["n_removed_chosen"] == sum(r["n_removed"] for r in d["choice_rounds"])
     # The first round's rows come first, in the order the first round removed them.
     np.testing.assert_array_equal(order[: len(first)],
                                   algorithm1(once.score, once.diagnostics["alpha"]).removed)
-    assert d["refits"] == sum(r["refits"] for r in d["rounds"])
+    assert d["refits"] == sum(r["refits"] for r in d["choice_rounds"])
 
 
 def test_a_later_round_weighs_the_proposals_auto_makes_on_the_kept_rows(memorised):
@@ -63,7 +65,7 @@ def test_a_later_round_weighs_the_proposals_auto_makes_on_the_kept_rows(memorise
                            l2=policy_l2(policy), max_iter=AutoOptions().refit_max_iter)
     alone = auto(replace(policy, module=model), train.subset(kept), ref, AutoOptions(rounds=1),
                  seed=0)
-    second = again.diagnostics["rounds"][1]
+    second = again.diagnostics["choice_rounds"][1]
     assert second["candidates"] == alone.diagnostics["candidates"]
     # Chosen beyond chance: a removal whose gain over removing nothing more is significant.
     assert second["chosen"] == "none" or second["validation_loss_chosen"] < second[
@@ -90,11 +92,11 @@ def test_a_clean_set_is_judged_in_one_round():
     train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=5)
     policy, _ = fit_policy(train, "linear")
     d = auto(policy, train, ref, seed=1).diagnostics
-    assert [r["chosen"] for r in d["rounds"]] == ["none"] and d["refits"] == d["rounds"][0][
-        "refits"]
+    rounds = d["choice_rounds"]
+    assert [r["chosen"] for r in rounds] == ["none"] and d["refits"] == rounds[0]["refits"]
 
 
-def test_rounds_must_be_positive_and_only_for_auto(tmp_path):
+def test_rounds_must_be_positive_and_name_a_detectors_rounds(tmp_path):
     with pytest.raises(Exception, match="rounds must be"):
         AutoOptions(rounds=0)
     train, ref, _ = make_sets(n_train=60, n_ref=30, seed=2)
@@ -105,8 +107,13 @@ def test_rounds_must_be_positive_and_only_for_auto(tmp_path):
     done = CliRunner().invoke(cli, [*base, "--rounds", "0"])
     assert done.exit_code == 2 and "--rounds" in done.output
     done = CliRunner().invoke(cli, [*base, "--detector", "cv-residual", "--rounds", "2"])
-    assert done.exit_code != 0 and "rounds" in done.output
+    assert done.exit_code != 0 and "has no option 'rounds'" in done.output
     assert not (tmp_path / "o.csv").exists()
+    # refit-residual's rounds are its rounds of trimming and re-fitting.
+    done = CliRunner().invoke(cli, [*base, "--detector", "refit-residual", "--rounds", "2",
+                                    "--json", "-q"])
+    assert done.exit_code == 0, done.output
+    assert len(json.loads(done.stdout)["diagnostics"]["rounds"]) == 2
 
 
 def test_clean_says_what_each_round_chose(tmp_path, memorised):

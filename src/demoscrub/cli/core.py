@@ -172,7 +172,8 @@ def influence_options(f):
         default=None,
         help="--detector auto: the most rounds of choosing again on what a choice keeps, the "
         "policy re-fitted without the removed rows, while a round earns its removal "
-        "(default 3; 1 chooses once).",
+        "(default 3; 1 chooses once). --detector refit-residual: its rounds of trimming and "
+        "re-fitting (default 1).",
     )(f)
     return f
 
@@ -841,7 +842,7 @@ def _choice_lines(d: dict) -> list[str]:
     none = next(c for c in d["candidates"] if c["detector"] == "none")
     contradicted = d.get("n_contradicted", 0)
     beyond = f" beyond the {contradicted} contradicted rows" if contradicted else ""
-    rounds = d.get("rounds", [])
+    rounds = d.get("choice_rounds", [])
     first = rounds[0] if rounds else {"chosen": d["chosen"], "alpha": d["alpha"],
                                       "n_removed": d["n_removed_chosen"]}
     chose = (
@@ -877,7 +878,7 @@ def _choice_lines(d: dict) -> list[str]:
 
 def _removing_rounds(d: dict) -> int:
     """How many of auto's rounds removed something."""
-    return sum(r["chosen"] != "none" for r in d.get("rounds", []))
+    return sum(r["chosen"] != "none" for r in d.get("choice_rounds", []))
 
 
 def _round_lines(d: dict, rounds: list[dict]) -> list[str]:

@@ -628,7 +628,7 @@ def auto(
     ``diagnostics["candidates"]`` every proposal's validation loss (module docstring). While a
     round removes something, and up to ``options.rounds`` rounds, the choice is made again on
     the rows it keeps, with the policy re-fitted without the removed ones
-    (``diagnostics["rounds"]``); the scores then put every row an earlier round removed below
+    (``diagnostics["choice_rounds"]``); the scores then put every row an earlier round removed below
     the last removing round's scores of the rest. With fewer than 2 x :data:`MIN_VALIDATION`
     reference demonstrations there is nothing to choose on: ``cv-residual`` at the paper's
     alpha, with a warning."""
@@ -683,7 +683,7 @@ def auto(
         "alpha": alpha,
         "n_removed_chosen": total_removed,
         "candidates": rounds[0].table(),
-        "rounds": [r.summary() for r in rounds],
+        "choice_rounds": [r.summary() for r in rounds],
         "n_anchor": len(anchor),
         "n_validation": len(validation),
         "refits": sum(len(r.masks) for r in rounds),
