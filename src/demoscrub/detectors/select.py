@@ -496,9 +496,10 @@ def _rough_kept(rough: np.ndarray | None, removed: np.ndarray, episodes) -> dict
 class Round:
     """One choice of ``auto`` on the ``rows`` [n] of the training set it was made on: the
     candidates' ``scores`` there, every proposal (detector and alpha pairs, ``masks`` over the
-    rows, validation ``losses``, re-fitted ``models``), the ``chosen`` key, its detector ``name``
-    and ``alpha``, the ``settled`` rows every proposal removed and the ``rough`` ones, and
-    what a later round reuses: the ``tolerance_scale`` and the kinematic ``misfit_squared``."""
+    rows, validation ``losses``), the ``chosen`` key with its re-fitted model (``models``), its
+    detector ``name`` and ``alpha``, the ``settled`` rows every proposal removed and the
+    ``rough`` ones, and what a later round reuses: the ``tolerance_scale`` and the kinematic
+    ``misfit_squared``."""
 
     rows: np.ndarray
     scores: dict
@@ -580,11 +581,12 @@ def choice_round(
             list(masks.values()), options.workers, done=bar.advance,
         )
     losses = {key: loss for key, (loss, _) in zip(masks, each, strict=True)}
-    models = {key: model for key, (_, model) in zip(masks, each, strict=True)}
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     rule = choose if reused is None else choose_gated
     chosen = rule(losses, removed, validation_clusters(validation))
     name, alpha = proposals[chosen][0]
+    # Only the chosen re-fit is kept: the next round's theta_hat.
+    models = {chosen: each[list(masks).index(chosen)][1]}
     return Round(rows, dict(scores), proposals, masks, losses, models, chosen, name, alpha,
                  settled, rough, scale, squared)
 
