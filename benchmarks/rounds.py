@@ -21,7 +21,7 @@ from demoscrub.detectors.select import AutoOptions, auto
 from demoscrub.experiments.generator import ERROR_KINDS, generate_benchmark
 from demoscrub.handling import algorithm1
 from demoscrub.metrics import gap_recovered, pcr
-from demoscrub.policies.fit import fit_policy
+from demoscrub.policies.fit import derivation_for, fit_policy
 
 LEAST_GAP = 2.0
 
@@ -53,14 +53,18 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
     }
 
 
-def study_set(regime, errors, share, seed, policy_name, most_rounds) -> list[dict]:
-    bench = generate_benchmark(regime, small=True, seed=seed, errors=errors)
+def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
+              as_clean=False) -> list[dict]:
+    """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
+    (float32, no polish), else with `fit_policy`'s default."""
+    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
         misleading = bench.labels[share]["misleading"].to_numpy() == 1
     else:
         train, misleading = bench.clean, np.zeros(len(bench.clean), dtype=bool)
-    base, _ = fit_policy(train, policy_name, seed=seed)
+    base, _ = fit_policy(train, policy_name, seed=seed,
+                         **(derivation_for(False) if as_clean else {}))
     before = pcr(base.predict(bench.test.states), bench.test.actions)
     oracle = before
     if misleading.any():
@@ -91,17 +95,23 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=AutoOptions().rounds,
                         help="the most rounds compared with choosing once")
     parser.add_argument("--no-mixed", action="store_true")
+    parser.add_argument("--mixed-only", action="store_true", help="only the mixture of --kinds")
+    parser.add_argument("--full", action="store_true", help="the paper's sizes (7200 training)")
+    parser.add_argument("--as-clean", action="store_true",
+                        help="derive theta_hat as `clean` does for auto (float32, no polish)")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
-    sets = [((kind,), share, args.seed) for kind in args.kinds for share in args.shares]
+    sets = [] if args.mixed_only else [
+        ((kind,), share, args.seed) for kind in args.kinds for share in args.shares]
     if not args.no_mixed and len(args.kinds) > 1:
         sets += [(tuple(args.kinds), share, args.seed) for share in args.shares]
     sets += [(("glitch",), 0.0, seed) for seed in args.clean_seeds]
     rows = []
     for regime in args.regimes:
         for errors, share, seed in sets:
-            rows += study_set(regime, errors, share, seed, args.policy, args.rounds)
+            rows += study_set(regime, errors, share, seed, args.policy, args.rounds,
+                              small=not args.full, as_clean=args.as_clean)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])
