@@ -842,9 +842,7 @@ def _choice_lines(d: dict) -> list[str]:
     none = next(c for c in d["candidates"] if c["detector"] == "none")
     contradicted = d.get("n_contradicted", 0)
     beyond = f" beyond the {contradicted} contradicted rows" if contradicted else ""
-    rounds = d.get("choice_rounds", [])
-    first = rounds[0] if rounds else {"chosen": d["chosen"], "alpha": d["alpha"],
-                                      "n_removed": d["n_removed_chosen"]}
+    first = d["choice_rounds"][0]
     chose = (
         f"to remove nothing{beyond} (rows ranked by {d['scored_by']})" if first["chosen"] == "none"
         else f"{first['chosen']} at alpha {first['alpha']:g} ({first['n_removed']} rows)"
@@ -861,7 +859,7 @@ def _choice_lines(d: dict) -> list[str]:
         f"  validation loss: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
-        *_round_lines(d, rounds),
+        *_round_lines(d),
     ]
     if d.get("rough_kept_rows"):
         lines.append(f"  kept {d['rough_kept_rows']} rows of {d['rough_kept_episodes']} episodes "
@@ -881,12 +879,10 @@ def _removing_rounds(d: dict) -> int:
     return sum(r["chosen"] != "none" for r in d.get("choice_rounds", []))
 
 
-def _round_lines(d: dict, rounds: list[dict]) -> list[str]:
+def _round_lines(d: dict) -> list[str]:
     """What the rounds after the first chose, and why they stopped."""
-    lines = []
+    rounds, lines = d["choice_rounds"], []
     for number, later in enumerate(rounds[1:], start=2):
-        losses = (f"validation loss {later['validation_loss_none']:.6g} removing nothing more, "
-                  f"{later['validation_loss_chosen']:.6g} chosen")
         if later["chosen"] == "none":
             lines.append(f"  round {number}, the policy re-fitted without them: no removal "
                          f"beat removing nothing more beyond chance ({later['refits']} re-fits)"
@@ -894,7 +890,9 @@ def _round_lines(d: dict, rounds: list[dict]) -> list[str]:
         else:
             lines.append(f"  round {number}, the policy re-fitted without them: "
                          f"{later['chosen']} at alpha {later['alpha']:g} "
-                         f"({later['n_removed']} more rows; {losses})")
+                         f"({later['n_removed']} more rows; validation loss "
+                         f"{later['validation_loss_none']:.6g} removing nothing more, "
+                         f"{later['validation_loss_chosen']:.6g} chosen)")
     if len(rounds) > 1:
         if rounds[-1]["chosen"] != "none":
             lines.append(f"  stopped at the most rounds, {len(rounds)} (--rounds)")

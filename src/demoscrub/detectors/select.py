@@ -496,7 +496,7 @@ def _rough_kept(rough: np.ndarray | None, removed: np.ndarray, episodes) -> dict
 class Round:
     """One choice of ``auto`` on the ``rows`` [n] of the training set it was made on: the
     candidates' ``scores`` there, every proposal (detector and alpha pairs, ``masks`` over the
-    rows, validation ``losses``), the ``chosen`` key with its re-fitted model (``models``), its
+    rows, validation ``losses``), the ``chosen`` key with its re-fitted ``model``, its
     detector ``name`` and ``alpha``, the ``settled`` rows every proposal removed and the
     ``rough`` ones, and what a later round reuses: the ``tolerance_scale`` and the kinematic
     ``misfit_squared``."""
@@ -506,7 +506,7 @@ class Round:
     proposals: dict
     masks: dict
     losses: dict
-    models: dict
+    model: object
     chosen: tuple
     name: str
     alpha: float
@@ -527,6 +527,11 @@ class Round:
         """The rows (of the whole training set) the chosen proposal removes."""
         return self.rows[self.masks[self.chosen]]
 
+    @property
+    def n_removed(self) -> int:
+        """How many rows the chosen proposal removes."""
+        return int(self.masks[self.chosen].sum())
+
     def table(self) -> list[dict]:
         """Every proposal's detector, alpha, rows removed and mean validation loss."""
         return [
@@ -541,7 +546,7 @@ class Round:
         removing nothing more and of the choice, the re-fits."""
         return {
             "chosen": self.name, "alpha": self.alpha, "n_rows": len(self.rows),
-            "n_removed": int(self.masks[self.chosen].sum()), "refits": len(self.masks),
+            "n_removed": self.n_removed, "refits": len(self.masks),
             "validation_loss_none": float(self.losses[next(iter(self.masks))].mean()),
             "validation_loss_chosen": float(self.losses[self.chosen].mean()),
             "candidates": self.table(),
@@ -585,9 +590,8 @@ def choice_round(
     rule = choose if reused is None else choose_gated
     chosen = rule(losses, removed, validation_clusters(validation))
     name, alpha = proposals[chosen][0]
-    # Only the chosen re-fit is kept: the next round's theta_hat.
-    models = {chosen: each[list(masks).index(chosen)][1]}
-    return Round(rows, dict(scores), proposals, masks, losses, models, chosen, name, alpha,
+    model = each[list(masks).index(chosen)][1]  # the next round's theta_hat
+    return Round(rows, dict(scores), proposals, masks, losses, model, chosen, name, alpha,
                  settled, rough, scale, squared)
 
 
@@ -657,7 +661,7 @@ def auto(
     while rounds[-1].name != "none" and len(rounds) < options.rounds:
         last = rounds[-1]
         kept = np.setdiff1d(last.rows, last.removed)
-        refitted = replace(policy, module=last.models[last.chosen])
+        refitted = replace(policy, module=last.model)
         rounds.append(choice_round(
             refitted, train, kept, anchor, validation, options, seed, quiet,
             last.reused(kept), f"round {len(rounds) + 1}: choosing again (re-fits)",
@@ -677,13 +681,11 @@ def auto(
     elif name == "none" and final.settled is not None:
         alpha = alpha_removing_only(score, final.settled)
     judged = rounds[-1]
-    total_removed = sum(int(r.masks[r.chosen].sum()) for r in removing) if removing else int(
-        final.masks[final.chosen].sum())
     diagnostics = {
         "chosen": name,
         "scored_by": scored_by,
         "alpha": alpha,
-        "n_removed_chosen": total_removed,
+        "n_removed_chosen": sum(r.n_removed for r in removing or rounds[:1]),
         "candidates": rounds[0].table(),
         "choice_rounds": [r.summary() for r in rounds],
         "n_anchor": len(anchor),
