@@ -171,7 +171,7 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
             check_trainable(demos)
             implausible_warning(demos)
     with clock.stage("derive"), clock.wrapping({
-        "derive/lbfgs": (derivation, "_lbfgs"),
+        "derive/lbfgs": (derivation, "_lbfgs_in"),
         "derive/polish": (derivation, "_newton_polish"),
     }):
         policy, report = fit.fit_policy(
@@ -186,7 +186,7 @@ def run_stages(train_csv: Path, ref_csv: Path, out_csv: Path, seed: int) -> None
         "detect/forest": (select, "cv_forest"),
         "detect/residual": (select, "residual_scores"),
         "detect/pooled": (select, "episode_scores"),
-        "detect/kinematic": (select, "kinematic_scores"),
+        "detect/kinematic": (select, "misfit"),
         "detect/proposals": (select, "fit_all"),
         "algorithm1": (pipeline, "handle_scores"),
     }):

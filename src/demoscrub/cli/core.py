@@ -838,7 +838,8 @@ def _choice_lines(d: dict) -> list[str]:
     """What --detector auto chose and the held-out reference numbers behind the choice."""
     if "candidates" not in d:
         return []  # nothing was chosen: the fallback's warning says why
-    best = min(d["candidates"], key=lambda c: c["validation_loss"])
+    best = min((c for c in d["candidates"] if not c.get("stopped_early")),
+               key=lambda c: c["validation_loss"])
     none = next(c for c in d["candidates"] if c["detector"] == "none")
     contradicted = d.get("n_contradicted", 0)
     beyond = f" beyond the {contradicted} contradicted rows" if contradicted else ""
@@ -851,6 +852,10 @@ def _choice_lines(d: dict) -> list[str]:
         f"auto: chose {chose} on {d['n_validation']} held-out reference demonstrations, "
         f"{d['refits']} re-fits in {d['seconds']['total']:.1f} s",
     ]
+    if d.get("refits_stopped_early"):
+        lines.append(f"  {d['refits_stopped_early']} re-fits stopped after {d['race_iter']} "
+                     f"iterations, more than {d['race_bound']:g} standard errors behind the "
+                     f"best proposal's validation loss then")
     if contradicted:
         lines.append(f"  {contradicted} rows record an action the other camera views of their "
                      f"moment contradict (elsewhere the views agree exactly): every proposal "

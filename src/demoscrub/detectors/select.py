@@ -31,7 +31,9 @@ nothing fitted to any benchmark:
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
-   by its mean loss on the validation part.
+   by its mean loss on the validation part. The re-fits are paused after :data:`RACE_ITER`
+   iterations: one then more than :data:`RACE_BOUND` standard errors behind the best proposal
+   stops there, out of the choice; the others go on as if never paused (:func:`refit_proposals`).
 4. The choice is the proposal that removes the fewest demonstrations among those whose validation
    loss is within one standard error (of the paired per-demonstration differences) of the best:
    removing a demonstration has to earn its place, so a teacher loses as little as the evidence
@@ -92,7 +94,8 @@ from demoscrub.detectors.views import (
 from demoscrub.errors import DemoscrubError
 from demoscrub.fits import fit_all
 from demoscrub.handling import handle_groups, negative_proportion
-from demoscrub.policies.fit import fresh_model, policy_l2, refit_model
+from demoscrub.policies.derivation import LBFGS_CHUNK
+from demoscrub.policies.fit import StagedRefit, fresh_model, policy_l2
 from demoscrub.policies.io import TrainedPolicy
 from demoscrub.progress import progress_bar
 
@@ -127,6 +130,18 @@ RANKING_WHEN_NONE = "cv-residual"
 #: How far below the other scores the rows the camera views contradict are put: while one of
 #: them is left, r stays above 100/101, so Algorithm 1 at any alpha up to 0.99 removes them all.
 CONTRADICTED_MARGIN = 100.0
+#: After how many of their L-BFGS iterations the proposals' re-fits are compared (a pause of the
+#: optimiser that changes none of its iterations), and how far behind the best one, in standard
+#: errors of the paired validation differences, a re-fit may be then and still be taken to the
+#: end. Between this pause and 100 iterations a proposal's distance to the best moved by at most
+#: 1.7 standard errors on the benchmark's small ``sessions`` and ``mocap`` sets and the
+#: 10,000-row set of ``benchmarks/clean_stages.py`` (31 sets), and no choice changed at 3 or 4
+#: (benchmarks/README.md, "Re-fits stopped early").
+RACE_ITER = LBFGS_CHUNK
+RACE_BOUND = 4.0
+#: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
+#: mostly; beyond it every re-fit runs to the end without a pause.
+RACE_MEMORY = 2**30
 
 
 @dataclass(frozen=True)
@@ -138,7 +153,8 @@ class AutoOptions:
     (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it) and the
     ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`), and the most
     ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
-    11)."""
+    11), and the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
+    end)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -150,6 +166,7 @@ class AutoOptions:
     workers: int | None = None
     outlier_rule: str = "teacher"
     rounds: int = 3
+    race_bound: float | None = RACE_BOUND
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -169,6 +186,8 @@ class AutoOptions:
             )
         positive("refit_max_iter", self.refit_max_iter)
         positive("rounds", self.rounds)
+        if self.race_bound is not None:
+            positive("race_bound", self.race_bound)
         positive("batch_size", self.batch_size)
         if self.workers is not None:
             positive("workers", self.workers)
@@ -355,15 +374,79 @@ def propose(
     return proposals, masks
 
 
-def _refit(policy, train, keep, validation, options, l2) -> tuple[np.ndarray, object]:
-    """(the validation losses, the model) of a policy re-fitted on the ``keep`` rows."""
-    module, _ = refit_model(
-        policy.module, train.states[keep], train.actions[keep], l2=l2,
-        max_iter=options.refit_max_iter,
-    )
-    return demonstration_losses(
-        module, validation.states, validation.actions, options.batch_size
-    ), module
+def behind(losses: np.ndarray, best: np.ndarray, clusters: np.ndarray | None) -> float:
+    """How many standard errors (paired, clustered) the mean of ``losses`` is above ``best``'s."""
+    difference = losses - best
+    error = standard_error(difference, clusters)
+    if error > 0:
+        return float(difference.mean() / error)
+    return np.inf if difference.mean() > 0 else 0.0
+
+
+def _held_bytes(policy: TrainedPolicy, demos: DemoSet) -> int:
+    """About what one paused re-fit holds: its L-BFGS history (two vectors per remembered step)
+    and a float32 copy of the rows."""
+    parameters = getattr(policy.module, "parameters", None)
+    size = sum(p.numel() for p in parameters()) if parameters else 0
+    return 4 * (110 * size + 2 * len(demos) * (demos.state_dim + demos.action_dim))
+
+
+def refit_proposals(
+    policy: TrainedPolicy, demos: DemoSet, masks: list[np.ndarray], validation: DemoSet,
+    options: AutoOptions, done=None,
+) -> tuple[list[np.ndarray], list[object | None], list[bool]]:
+    """Every proposal's re-fit without its ``masks`` rows (warm started from theta_hat, the same
+    ridge penalty, ``options.refit_max_iter`` float32 L-BFGS iterations): the validation
+    losses, the models and which re-fits stopped early. All are paused after
+    :data:`RACE_ITER` iterations; one whose validation loss is then more than
+    ``options.race_bound`` standard errors behind the best is not taken further (its losses
+    are those at the pause, its model None), the rest continue to the end as if never paused.
+    The first mask (removing nothing more) is always taken to the end; ``done`` is called as
+    each re-fit ends."""
+    l2 = policy_l2(policy)
+    budget = options.refit_max_iter
+    pause = budget
+    if (options.race_bound is not None and budget > RACE_ITER
+            and len(masks) * _held_bytes(policy, demos) <= RACE_MEMORY):
+        pause = RACE_ITER
+
+    def validation_losses(fit: StagedRefit) -> tuple[np.ndarray, object]:
+        model = fit.model()
+        return demonstration_losses(model, validation.states, validation.actions,
+                                    options.batch_size), model
+
+    def start(mask: np.ndarray) -> tuple[StagedRefit, np.ndarray, object]:
+        fit = StagedRefit(policy.module, demos.states[~mask], demos.actions[~mask], l2=l2)
+        fit.advance(pause)
+        return fit, *validation_losses(fit)
+
+    paused = fit_all(start, masks, options.workers, done=done if pause == budget else None)
+    losses = [loss for _, loss, _ in paused]
+    models = [model for _, _, model in paused]
+    stopped = [False] * len(masks)
+    if pause == budget:
+        return losses, models, stopped
+    clusters = validation_clusters(validation)
+    best = losses[min(range(len(masks)), key=lambda i: losses[i].mean())]
+    going = []
+    for i, (fit, loss, _) in enumerate(paused):
+        unfinished = fit.steps is not None and not fit.steps.descent.stopped
+        if i and unfinished and behind(loss, best, clusters) > options.race_bound:
+            stopped[i], models[i] = True, None
+            if done:
+                done()
+        else:
+            going.append(i)
+
+    def finish(i: int) -> tuple[np.ndarray, object]:
+        fit = paused[i][0]
+        fit.advance(budget - pause)
+        return validation_losses(fit)
+
+    for i, (loss, model) in zip(going, fit_all(finish, going, options.workers, done=done),
+                                strict=True):
+        losses[i], models[i] = loss, model
+    return losses, models, stopped
 
 
 def standard_error(difference: np.ndarray, clusters: np.ndarray | None) -> float:
@@ -498,8 +581,9 @@ class Round:
     candidates' ``scores`` there, every proposal (detector and alpha pairs, ``masks`` over the
     rows, validation ``losses``), the ``chosen`` key with its re-fitted ``model``, its
     detector ``name`` and ``alpha``, the ``settled`` rows every proposal removed and the
-    ``rough`` ones, and what a later round reuses: the ``tolerance_scale`` and the kinematic
-    ``misfit_squared``."""
+    ``rough`` ones, what a later round reuses: the ``tolerance_scale`` and the kinematic
+    ``misfit_squared``, and the proposals whose re-fits ``stopped`` early
+    (:func:`refit_proposals`; their losses are those at the pause)."""
 
     rows: np.ndarray
     scores: dict
@@ -514,6 +598,7 @@ class Round:
     rough: np.ndarray | None
     tolerance_scale: float
     misfit_squared: np.ndarray | None
+    stopped: set = frozenset()
 
     def reused(self, kept: np.ndarray) -> dict:
         """What the next round, on the ``kept`` rows, takes over from this one."""
@@ -533,10 +618,12 @@ class Round:
         return int(self.masks[self.chosen].sum())
 
     def table(self) -> list[dict]:
-        """Every proposal's detector, alpha, rows removed and mean validation loss."""
+        """Every proposal's detector, alpha, rows removed, mean validation loss and whether its
+        re-fit stopped early."""
         return [
             {"detector": detector, "alpha": a, "n_removed": int(self.masks[key].sum()),
-             "validation_loss": float(self.losses[key].mean())}
+             "validation_loss": float(self.losses[key].mean()),
+             "stopped_early": key in self.stopped}
             for key in self.masks
             for detector, a in self.proposals[key]
         ]
@@ -547,6 +634,7 @@ class Round:
         return {
             "chosen": self.name, "alpha": self.alpha, "n_rows": len(self.rows),
             "n_removed": self.n_removed, "refits": len(self.masks),
+            "refits_stopped_early": len(self.stopped),
             "validation_loss_none": float(self.losses[next(iter(self.masks))].mean()),
             "validation_loss_chosen": float(self.losses[self.chosen].mean()),
             "candidates": self.table(),
@@ -579,20 +667,23 @@ def choice_round(
         scores = {name: contradicted_first(values, settled, scores.agreement)
                   for name, values in scores.items()}
     proposals, masks = propose(scores, options.alphas, labels, len(demos), settled)
-    l2 = policy_l2(policy)
     with progress_bar(label, len(masks), quiet) as bar:
-        each = fit_all(
-            lambda mask: _refit(policy, demos, ~mask, validation, options, l2),
-            list(masks.values()), options.workers, done=bar.advance,
-        )
-    losses = {key: loss for key, (loss, _) in zip(masks, each, strict=True)}
+        each, models, early = refit_proposals(policy, demos, list(masks.values()), validation,
+                                              options, done=bar.advance)
+    losses = dict(zip(masks, each, strict=True))
+    stopped = {key for key, early in zip(masks, early, strict=True) if early}
+    finished = {key: loss for key, loss in losses.items() if key not in stopped}
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
-    rule = choose if reused is None else choose_gated
-    chosen = rule(losses, removed, validation_clusters(validation))
+    clusters = validation_clusters(validation)
+    if reused is None:
+        chosen = choose(finished, removed, clusters)
+    else:  # the bound counts every proposal looked at, stopped early or not
+        chosen = choose_gated(finished, removed, clusters,
+                              bound=significance_bound(len(masks) - 1))
     name, alpha = proposals[chosen][0]
-    model = each[list(masks).index(chosen)][1]  # the next round's theta_hat
+    model = models[list(masks).index(chosen)]  # the next round's theta_hat
     return Round(rows, dict(scores), proposals, masks, losses, model, chosen, name, alpha,
-                 settled, rough, scale, squared)
+                 settled, rough, scale, squared, stopped)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -691,6 +782,9 @@ def auto(
         "n_anchor": len(anchor),
         "n_validation": len(validation),
         "refits": sum(len(r.masks) for r in rounds),
+        "refits_stopped_early": sum(len(r.stopped) for r in rounds),
+        "race_iter": RACE_ITER,
+        "race_bound": options.race_bound,
         "tolerance_scale": rounds[0].tolerance_scale,
         "n_contradicted": sum(0 if r.settled is None else int(r.settled.sum()) for r in rounds),
         **_rough_kept(judged.rough, judged.masks[judged.chosen],

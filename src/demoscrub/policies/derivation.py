@@ -248,15 +248,60 @@ def _lbfgs_in(
     quiet: bool,
 ) -> int:
     """:func:`_lbfgs` with the policy, the data and the proximal anchor in ``precision``."""
-    if precision == s.dtype:
-        return _lbfgs(objective, s, a, max_iter, grad_tol, quiet)
-    flat = objective.flat
-    low = FlatPolicy(copy.deepcopy(flat.module).to(precision), flat.loss_fn, flat.l2)
-    low_objective = _Objective(low, objective.proximal)
-    low_objective.anchor = objective.anchor.to(precision)
-    iterations = _lbfgs(low_objective, s.to(precision), a.to(precision), max_iter, grad_tol, quiet)
-    flat.load(low.theta().to(s.dtype))
+    steps = Steps(objective, s, a, precision, grad_tol)
+    iterations = steps.advance(max_iter, quiet)
+    steps.load()
     return iterations
+
+
+class Steps:
+    """L-BFGS on ``objective`` in ``precision`` (a copy of the policy, the data and the proximal
+    anchor when it is not the data's), taken as many iterations at a time as asked: paused at
+    multiples of :data:`LBFGS_CHUNK` it takes exactly the iterations of one uninterrupted call,
+    since the optimiser keeps its history between calls. :meth:`load` writes the parameters
+    reached into the objective's policy."""
+
+    def __init__(self, objective: _Objective, s: torch.Tensor, a: torch.Tensor,
+                 precision: torch.dtype, grad_tol: float) -> None:
+        self.objective, self.low = objective, objective
+        if precision != s.dtype:
+            flat = objective.flat
+            low = FlatPolicy(copy.deepcopy(flat.module).to(precision), flat.loss_fn, flat.l2)
+            self.low = _Objective(low, objective.proximal)
+            self.low.anchor = objective.anchor.to(precision)
+            s, a = s.to(precision), a.to(precision)
+        self.descent = _Descent(self.low, s, a, grad_tol)
+        self.dtype = objective.flat.theta().dtype
+
+    @property
+    def iterations(self) -> int:
+        """Iterations taken so far."""
+        return self.descent.done
+
+    def advance(self, iterations: int, quiet: bool = True) -> int:
+        """Up to ``iterations`` more (fewer once converged); how many were taken."""
+        return self.descent.run(iterations, quiet)
+
+    def load(self) -> None:
+        """The parameters reached, into the objective's policy (in its precision)."""
+        if self.low is not self.objective:
+            self.objective.flat.load(self.low.flat.theta().to(self.dtype))
+
+
+def staged_derivation(
+    policy: nn.Module, states, actions, *, l2: float, loss_fn: LossFn = mse,
+    grad_tol: float = 1e-7, precision: torch.dtype = torch.float32,
+) -> Steps | None:
+    """:func:`derive_policy` with ``fit_normalisation=False`` and ``polish=False``, in steps:
+    ``advance(n)`` then ``load()`` leaves ``policy`` as ``derive_policy(..., max_iter=n)`` would
+    (for ``n`` a multiple of :data:`LBFGS_CHUNK` when paused in between). None when the policy
+    is solved in closed form instead (a linear policy's least squares, done here)."""
+    s, a = as_tensor(states), as_tensor(actions)
+    objective = _Objective(FlatPolicy(policy, loss_fn, l2), 0.0)
+    if isinstance(policy, LinearPolicy) and loss_fn is mse:
+        _least_squares(policy, s, a, l2)
+        return None
+    return Steps(objective, s, a, precision, grad_tol)
 
 
 def fixed_features(module: nn.Module, states: torch.Tensor):
@@ -283,49 +328,62 @@ def _lbfgs(
     grad_tol: float,
     quiet: bool,
 ) -> int:
-    flat = objective.flat
-    params = [p for p in flat.module.parameters() if p.requires_grad]
-    anchor = objective.anchor.split(flat.numels)
-    optimizer = torch.optim.LBFGS(
-        params,
-        lr=1.0,
-        max_iter=LBFGS_CHUNK,
-        history_size=50,
-        tolerance_grad=grad_tol,
-        tolerance_change=0.0,
-        line_search_fn="strong_wolfe",
-    )
+    return _Descent(objective, s, a, grad_tol).run(max_iter, quiet)
 
-    inputs, predict = fixed_features(flat.module, s)
 
-    def closure() -> torch.Tensor:
-        optimizer.zero_grad()
-        loss = flat.loss_fn(predict(inputs), a).mean()
-        if flat.l2:
-            loss = loss + 0.5 * flat.l2 * sum(p.pow(2).sum() for p in params)
-        if objective.proximal:
-            loss = loss + 0.5 * objective.proximal * sum(
-                (p - p0.view_as(p)).pow(2).sum() for p, p0 in zip(params, anchor, strict=True)
-            )
-        loss.backward()
-        return loss
+class _Descent:
+    """Full-batch L-BFGS (strong-Wolfe line search) on an objective, resumable: :meth:`run`
+    continues with the optimiser's history."""
 
-    done = 0
-    group = optimizer.param_groups[0]
-    with progress_bar("deriving policy (L-BFGS)", total=max_iter, quiet=quiet) as bar:
-        while done < max_iter:
-            # The last call is shorter, so that max_iter is the budget however it divides.
-            chunk = min(LBFGS_CHUNK, max_iter - done)
-            group["max_iter"], group["max_eval"] = chunk, chunk * 5 // 4
-            before = optimizer.state[params[0]].get("n_iter", 0)
-            loss = optimizer.step(closure)
-            after = optimizer.state[params[0]].get("n_iter", 0)
-            step = max(after - before, 1)
-            done += step
-            grad_norm = torch.cat([p.grad.reshape(-1) for p in params]).norm()
-            bar.advance(step)
-            bar.update(info=f"loss {loss.item():.4g} |grad| {grad_norm.item():.2g}")
-            if grad_norm <= grad_tol or after - before < chunk:
+    def __init__(self, objective: _Objective, s: torch.Tensor, a: torch.Tensor,
+                 grad_tol: float) -> None:
+        flat = objective.flat
+        self.params = params = [p for p in flat.module.parameters() if p.requires_grad]
+        anchor = objective.anchor.split(flat.numels)
+        self.grad_tol, self.done, self.stopped = grad_tol, 0, False
+        self.optimizer = optimizer = torch.optim.LBFGS(
+            params,
+            lr=1.0,
+            max_iter=LBFGS_CHUNK,
+            history_size=50,
+            tolerance_grad=grad_tol,
+            tolerance_change=0.0,
+            line_search_fn="strong_wolfe",
+        )
+        inputs, predict = fixed_features(flat.module, s)
+
+        def closure() -> torch.Tensor:
+            optimizer.zero_grad()
+            loss = flat.loss_fn(predict(inputs), a).mean()
+            if flat.l2:
+                loss = loss + 0.5 * flat.l2 * sum(p.pow(2).sum() for p in params)
+            if objective.proximal:
+                loss = loss + 0.5 * objective.proximal * sum(
+                    (p - p0.view_as(p)).pow(2).sum() for p, p0 in zip(params, anchor, strict=True)
+                )
+            loss.backward()
+            return loss
+
+        self.closure = closure
+
+    def run(self, max_iter: int, quiet: bool) -> int:
+        """Up to ``max_iter`` more iterations; how many were taken."""
+        done, params, optimizer = 0, self.params, self.optimizer
+        group = optimizer.param_groups[0]
+        with progress_bar("deriving policy (L-BFGS)", total=max_iter, quiet=quiet) as bar:
+            while done < max_iter and not self.stopped:
+                # The last call is shorter, so that max_iter is the budget however it divides.
+                chunk = min(LBFGS_CHUNK, max_iter - done)
+                group["max_iter"], group["max_eval"] = chunk, chunk * 5 // 4
+                before = optimizer.state[params[0]].get("n_iter", 0)
+                loss = optimizer.step(self.closure)
+                after = optimizer.state[params[0]].get("n_iter", 0)
+                step = max(after - before, 1)
+                done += step
+                grad_norm = torch.cat([p.grad.reshape(-1) for p in params]).norm()
+                bar.advance(step)
+                bar.update(info=f"loss {loss.item():.4g} |grad| {grad_norm.item():.2g}")
                 # L-BFGS stopped early inside step(): converged or no further progress possible.
-                break
-    return done
+                self.stopped = bool(grad_norm <= self.grad_tol) or after - before < chunk
+        self.done += done
+        return done

@@ -15,7 +15,7 @@ from demoscrub.errors import DemoscrubError, check_choice
 from demoscrub.influence import distributed
 from demoscrub.influence.functional import FlatPolicy
 from demoscrub.influence.loss import LossFn, mse
-from demoscrub.policies.derivation import DerivationReport, derive_policy
+from demoscrub.policies.derivation import DerivationReport, derive_policy, staged_derivation
 from demoscrub.policies.estimators import (
     CLASS_PREFIX,
     ESTIMATOR_POLICIES,
@@ -161,6 +161,39 @@ def refit_model(
         polish=False, precision=torch.float32, quiet=quiet,
     )
     return module, report
+
+
+class StagedRefit:
+    """:func:`refit_model` taken in stages: ``advance(n)`` runs n more L-BFGS iterations and
+    :meth:`model` is the re-fit so far; after advances adding up to ``max_iter``, each but the
+    last a multiple of :data:`~demoscrub.policies.derivation.LBFGS_CHUNK`, it equals
+    ``refit_model(..., max_iter=max_iter)`` bit for bit. An estimator, or a linear policy solved
+    in closed form, is fitted in full at once. ``module`` is not modified."""
+
+    def __init__(self, module: PolicyModel, states: np.ndarray, actions: np.ndarray, *,
+                 l2: float) -> None:
+        self.steps = None
+        if isinstance(module, EstimatorModel):
+            self.module = module.refitted(states, actions)
+        else:
+            self.module = copy.deepcopy(module)
+            self.steps = staged_derivation(self.module, states, actions, l2=l2)
+
+    @property
+    def iterations(self) -> int:
+        """L-BFGS iterations taken so far (0 for a fit with none)."""
+        return 0 if self.steps is None else self.steps.iterations
+
+    def advance(self, iterations: int) -> None:
+        """Up to ``iterations`` more L-BFGS iterations (none left to a fit in full)."""
+        if self.steps is not None:
+            self.steps.advance(iterations)
+
+    def model(self) -> PolicyModel:
+        """A copy of the re-fitted model as it stands."""
+        if self.steps is not None:
+            self.steps.load()
+        return copy.deepcopy(self.module)
 
 
 def fresh_model(
