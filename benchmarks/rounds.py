@@ -17,7 +17,7 @@ import pandas as pd
 from error_kinds import cell  # the sibling script (benchmarks/ is on the path when run)
 
 from demoscrub.atomic import atomic_path
-from demoscrub.detectors.select import AutoOptions, auto
+from demoscrub.detectors.select import AutoOptions, auto, split_reference
 from demoscrub.experiments.generator import ERROR_KINDS, generate_benchmark
 from demoscrub.handling import algorithm1
 from demoscrub.metrics import gap_recovered, pcr
@@ -54,9 +54,11 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
-              as_clean=False) -> list[dict]:
+              as_clean=False, stop=False) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
-    (float32, no polish), else with `fit_policy`'s default."""
+    (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
+    rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
+    stopped early on the anchor half of the reference set (the one `auto` splits off)."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -64,21 +66,29 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     else:
         train, misleading = bench.clean, np.zeros(len(bench.clean), dtype=bool)
     base, _ = fit_policy(train, policy_name, seed=seed,
-                         **(derivation_for(False) if as_clean else {}))
+                         **(derivation_for(False) if as_clean or stop else {}))
     before = pcr(base.predict(bench.test.states), bench.test.actions)
     oracle = before
     if misleading.any():
         clean_policy, _ = fit_policy(train.subset(~misleading), policy_name, seed=seed)
         oracle = pcr(clean_policy.predict(bench.test.states), bench.test.actions)
     name = "+".join(errors) if len(errors) < len(ERROR_KINDS) else "all"
+    variants = [(str(rounds), AutoOptions(rounds=rounds), base) for rounds in (1, most_rounds)]
+    if stop:
+        anchor, _ = split_reference(bench.reference, AutoOptions().validation_share, seed)
+        stopped, report = fit_policy(train, policy_name, seed=seed, held_out=anchor,
+                                     **derivation_for(False))
+        print(f"  stopped early at {report.iterations} iterations", flush=True)
+        options = AutoOptions(rounds=most_rounds)
+        variants = [("as clean", options, base), ("stopped early", options, stopped)]
     rows = []
-    for rounds in (1, most_rounds):
+    for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
-               "seed": seed, "rounds": rounds, "n_train": len(train),
+               "seed": seed, "variant": variant, "n_train": len(train),
                "n_misleading": int(misleading.sum()),
                "pcr_before": before, "pcr_oracle": oracle}
-        row |= judged(train, misleading, bench, policy_name, seed, AutoOptions(rounds=rounds),
-                      before, oracle, base)
+        row |= judged(train, misleading, bench, policy_name, seed, options, before, oracle,
+                      policy)
         rows.append(row)
         print("  ".join(f"{k}={cell(v)}" for k, v in row.items()), flush=True)
     return rows
@@ -99,6 +109,9 @@ def main() -> None:
     parser.add_argument("--full", action="store_true", help="the paper's sizes (7200 training)")
     parser.add_argument("--as-clean", action="store_true",
                         help="derive theta_hat as `clean` does for auto (float32, no polish)")
+    parser.add_argument("--stop-early", action="store_true",
+                        help="compare theta_hat as `clean` derives it with theta_hat stopped "
+                        "early on the anchor half of the reference set, both with --rounds")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -111,17 +124,18 @@ def main() -> None:
     for regime in args.regimes:
         for errors, share, seed in sets:
             rows += study_set(regime, errors, share, seed, args.policy, args.rounds,
-                              small=not args.full, as_clean=args.as_clean)
+                              small=not args.full, as_clean=args.as_clean,
+                              stop=args.stop_early)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])
     summary = []
-    for (regime, rounds), group in table.groupby(["regime", "rounds"]):
+    for (regime, variant), group in table.groupby(["regime", "variant"]):
         clean = group[group["errors"] == "clean"]
         errs = group[group["errors"] != "clean"]
         lost = (clean["n_removed"] / clean["n_train"]).mean() if len(clean) else None
         summary.append({
-            "regime": regime, "rounds": rounds,
+            "regime": regime, "variant": variant,
             "clean_lost": lost,
             "precision_8": errs[errs["share"] == 0.08]["precision"].mean(),
             "precision_32": errs[errs["share"] == 0.32]["precision"].mean(),

@@ -22,6 +22,9 @@ from demoscrub.policies.models import LinearPolicy, Policy
 from demoscrub.progress import progress_bar
 
 CONVERGED_GRAD_NORM = 1e-5
+#: Chunks of :data:`LBFGS_CHUNK` iterations without a lower held-out loss before a derivation
+#: that watches one stops (``derive_policy(held_out=...)``).
+PATIENCE = 4
 
 
 @dataclass
@@ -34,6 +37,7 @@ class DerivationReport:
     converged: bool
     seconds: float
     l2: float
+    held_out_loss: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -56,6 +60,7 @@ def derive_policy(
     polish: bool = True,
     proximal: float = 0.0,
     precision: torch.dtype = torch.float64,
+    held_out: tuple | None = None,
     quiet: bool = True,
 ) -> DerivationReport:
     """Train ``policy`` (a demoscrub :class:`Policy` or any module mapping a float64 state batch to
@@ -78,6 +83,11 @@ def derive_policy(
     about half the cost of an iteration, and hands its parameters back in float64: enough for a
     re-fit whose losses are all that is read, not for the minimum influence functions need
     (the polish, when asked for, stays in float64).
+
+    ``held_out`` (states, actions) of demonstrations the fit must not see (the teacher's): the
+    L-BFGS iterations stop once :data:`PATIENCE` chunks of :data:`LBFGS_CHUNK` pass without a
+    lower mean loss on them, and the policy keeps the parameters of the lowest (early stopping;
+    the report's ``iterations`` are those, its ``held_out_loss`` that loss).
     """
     start = time.perf_counter()
     s, a = as_tensor(states), as_tensor(actions)
@@ -85,9 +95,13 @@ def derive_policy(
         policy.fit_normalisation(s, a)
     flat = FlatPolicy(policy, loss_fn, l2)
     objective = _Objective(flat, proximal)
+    held_loss = None
     if isinstance(policy, LinearPolicy) and loss_fn is mse:
         _least_squares(policy, s, a, l2, proximal)
         iterations = 1
+    elif held_out is not None:
+        iterations, held_loss = _early_stopped(precision, objective, s, a, held_out, max_iter,
+                                               grad_tol, quiet)
     else:
         iterations = _lbfgs_in(precision, objective, s, a, max_iter, grad_tol, quiet)
         if polish:
@@ -102,7 +116,32 @@ def derive_policy(
         converged=grad_norm <= CONVERGED_GRAD_NORM,
         seconds=time.perf_counter() - start,
         l2=l2,
+        held_out_loss=held_loss,
     )
+
+
+def _early_stopped(precision, objective, s, a, held_out, max_iter, grad_tol, quiet):
+    """(iterations, held-out loss) of L-BFGS stopped early on the ``held_out`` rows
+    (:func:`derive_policy`); the objective's policy left at the lowest held-out loss."""
+    flat = objective.flat
+    hs, ha = (as_tensor(v) for v in held_out)
+    steps = Steps(objective, s, a, precision, grad_tol)
+    best, best_theta, best_iterations, waited = float("inf"), flat.theta(), 0, 0
+    with progress_bar("deriving policy (L-BFGS, stopped early)", total=max_iter,
+                      quiet=quiet) as bar:
+        while steps.iterations < max_iter and waited < PATIENCE and not steps.descent.stopped:
+            taken = steps.advance(min(LBFGS_CHUNK, max_iter - steps.iterations))
+            steps.load()
+            with torch.no_grad():
+                loss = float(flat.losses(flat.theta(), hs, ha).mean())
+            if loss < best:
+                best, best_theta, best_iterations, waited = loss, flat.theta(), steps.iterations, 0
+            else:
+                waited += 1
+            bar.advance(taken)
+            bar.update(info=f"held-out loss {loss:.4g} (lowest {best:.4g})")
+    flat.load(best_theta)
+    return best_iterations, best
 
 
 class _Objective:

@@ -50,6 +50,7 @@ def fit_policy(
     max_iter: int = 1000,
     polish: bool = True,
     precision: torch.dtype = torch.float64,
+    held_out: DemoSet | None = None,
     quiet: bool = True,
     **config,
 ) -> tuple[TrainedPolicy, DerivationReport | EstimatorReport]:
@@ -57,6 +58,8 @@ def fit_policy(
     any module, trained in place. ``polish=False`` skips the Newton steps after L-BFGS, and
     ``precision=torch.float32`` runs L-BFGS in float32 (:func:`derive_policy`): a good fit at
     a fraction of the cost, for detectors that need no exact minimum (:func:`derivation_for`).
+    With ``held_out`` demonstrations (the teacher's, which the fit does not see) L-BFGS stops
+    early at their lowest loss (:func:`~demoscrub.policies.derivation.derive_policy`).
 
     An estimator policy (``knn``, ``forest``, ``gbr``, ``gp``, ``sklearn:package.module.Class``)
     is fitted instead, ``config`` its constructor's parameters
@@ -86,6 +89,7 @@ def fit_policy(
     report = derive_policy(
         module, train.states, train.actions, l2=l2, loss_fn=loss_fn, max_iter=max_iter,
         polish=polish, precision=precision, quiet=quiet,
+        held_out=None if held_out is None else (held_out.states, held_out.actions),
     )
     if not np.isfinite(report.train_loss) or not np.isfinite(report.grad_norm):
         raise DemoscrubError(
