@@ -115,13 +115,15 @@ def main() -> None:
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
-    sets = [] if args.mixed_only else [
-        ((kind,), share, args.seed) for kind in args.kinds for share in args.shares]
-    if not args.no_mixed and len(args.kinds) > 1:
-        sets += [(tuple(args.kinds), share, args.seed) for share in args.shares]
-    sets += [(("glitch",), 0.0, seed) for seed in args.clean_seeds]
     rows = []
     for regime in args.regimes:
+        # iid's demonstrations are single recordings: no later frame to lag behind.
+        kinds = [kind for kind in args.kinds if not (kind == "lag" and regime == "iid")]
+        sets = [] if args.mixed_only else [
+            ((kind,), share, args.seed) for kind in kinds for share in args.shares]
+        if not args.no_mixed and len(kinds) > 1:
+            sets += [(tuple(kinds), share, args.seed) for share in args.shares]
+        sets += [(("glitch",), 0.0, seed) for seed in args.clean_seeds]
         for errors, share, seed in sets:
             rows += study_set(regime, errors, share, seed, args.policy, args.rounds,
                               small=not args.full, as_clean=args.as_clean,
