@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -54,11 +55,13 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
-              as_clean=False, stop=False) -> list[dict]:
+              as_clean=False, stop=False, alphas=None) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
-    stopped early on the anchor half of the reference set (the one `auto` splits off)."""
+    stopped early on the anchor half of the reference set (the one `auto` splits off);
+    ``alphas``: instead of once against rounds, `auto` (``most_rounds``) with its own alphas
+    against these."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -81,6 +84,11 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
         print(f"  stopped early at {report.iterations} iterations", flush=True)
         options = AutoOptions(rounds=most_rounds)
         variants = [("as clean", options, base), ("stopped early", options, stopped)]
+    if alphas:
+        options = AutoOptions(rounds=most_rounds)
+        variants = [("default alphas", options, base),
+                    ("alphas " + ",".join(f"{a:g}" for a in alphas),
+                     replace(options, alphas=tuple(alphas)), base)]
     rows = []
     for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
@@ -112,6 +120,8 @@ def main() -> None:
     parser.add_argument("--stop-early", action="store_true",
                         help="compare theta_hat as `clean` derives it with theta_hat stopped "
                         "early on the anchor half of the reference set, both with --rounds")
+    parser.add_argument("--alphas", nargs="+", type=float,
+                        help="compare auto's alphas with these, both with --rounds")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -127,7 +137,7 @@ def main() -> None:
         for errors, share, seed in sets:
             rows += study_set(regime, errors, share, seed, args.policy, args.rounds,
                               small=not args.full, as_clean=args.as_clean,
-                              stop=args.stop_early)
+                              stop=args.stop_early, alphas=args.alphas)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

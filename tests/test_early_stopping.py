@@ -7,19 +7,25 @@ from conftest import make_sets
 
 from demoscrub.detectors.residual import demonstration_losses
 from demoscrub.pipeline import fit_policy
-from demoscrub.policies.derivation import LBFGS_CHUNK, PATIENCE
+from demoscrub.policies.derivation import LBFGS_CHUNK, PATIENCE, as_tensor, staged_derivation
+from demoscrub.policies.fit import default_l2
+from demoscrub.policies.models import make_policy
 
 
 def test_the_policy_keeps_the_chunk_with_the_lowest_held_out_loss():
     train, ref, _ = make_sets(n_train=240, n_ref=80, bad_frac=0.3, seed=3)
     stopped, report = fit_policy(train, "mlp", seed=0, held_out=ref, max_iter=600,
                                  polish=False, precision=torch.float32)
-    # The same derivation chunk by chunk, without stopping: its held-out losses after each.
+    # The same derivation chunk by chunk, without stopping (paused between the optimiser's
+    # calls, as tests/test_race.py checks is the uninterrupted derivation): the held-out losses.
+    module = make_policy("mlp", train.state_dim, train.action_dim, seed=0)
+    module.fit_normalisation(as_tensor(train.states), as_tensor(train.actions))
+    steps = staged_derivation(module, train.states, train.actions, l2=default_l2("mlp"))
     losses = []
-    for chunks in range(1, 600 // LBFGS_CHUNK + 1):
-        policy, _ = fit_policy(train, "mlp", seed=0, max_iter=chunks * LBFGS_CHUNK,
-                               polish=False, precision=torch.float32)
-        losses.append(demonstration_losses(policy.module, ref.states, ref.actions, 512).mean())
+    for _ in range(600 // LBFGS_CHUNK):
+        steps.advance(LBFGS_CHUNK)
+        steps.load()
+        losses.append(demonstration_losses(module, ref.states, ref.actions, 512).mean())
     # It stops PATIENCE chunks after the lowest so far (or at the budget), and keeps the lowest.
     best, waited = 0, 0
     for k in range(1, len(losses)):

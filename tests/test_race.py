@@ -124,8 +124,8 @@ def test_the_race_needs_a_longer_refit_than_its_pause(problem):
 
 def test_the_race_leaves_autos_choice_and_scores_as_they_were(problem):
     train, ref, policy = problem
-    raced = auto(policy, train, ref, seed=0)
-    whole = auto(policy, train, ref, AutoOptions(race_bound=None), seed=0)
+    raced = auto(policy, train, ref, AutoOptions(rounds=1), seed=0)
+    whole = auto(policy, train, ref, AutoOptions(rounds=1, race_bound=None), seed=0)
     d, w = raced.diagnostics, whole.diagnostics
     assert d["refits_stopped_early"] > 0 and w["refits_stopped_early"] == 0
     assert (d["chosen"], d["alpha"]) == (w["chosen"], w["alpha"])
