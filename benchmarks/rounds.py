@@ -55,13 +55,14 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
-              as_clean=False, stop=False, alphas=None) -> list[dict]:
+              as_clean=False, stop=False, alphas=None, lag_rules=False) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
     stopped early on the anchor half of the reference set (the one `auto` splits off);
     ``alphas``: instead of once against rounds, `auto` (``most_rounds``) with its own alphas
-    against these."""
+    against these; ``lag_rules``: `auto` (``most_rounds``) with `temporal`'s normal null
+    against its teacher-calibrated zero point."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -89,6 +90,10 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
         variants = [("default alphas", options, base),
                     ("alphas " + ",".join(f"{a:g}" for a in alphas),
                      replace(options, alphas=tuple(alphas)), base)]
+    if lag_rules:
+        options = AutoOptions(rounds=most_rounds)
+        variants = [("lag gaussian", replace(options, lag_rule="gaussian"), base),
+                    ("lag teacher", replace(options, lag_rule="teacher"), base)]
     rows = []
     for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
@@ -122,6 +127,8 @@ def main() -> None:
                         "early on the anchor half of the reference set, both with --rounds")
     parser.add_argument("--alphas", nargs="+", type=float,
                         help="compare auto's alphas with these, both with --rounds")
+    parser.add_argument("--lag-rules", action="store_true",
+                        help="compare temporal's normal null with the teacher's zero point")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -137,7 +144,8 @@ def main() -> None:
         for errors, share, seed in sets:
             rows += study_set(regime, errors, share, seed, args.policy, args.rounds,
                               small=not args.full, as_clean=args.as_clean,
-                              stop=args.stop_early, alphas=args.alphas)
+                              stop=args.stop_early, alphas=args.alphas,
+                              lag_rules=args.lag_rules)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

@@ -10,6 +10,7 @@ from demoscrub.detectors.temporal import (
     MAX_SHIFT,
     TemporalOptions,
     lag_scores,
+    teacher_shift,
     temporal,
     threshold,
 )
@@ -83,3 +84,60 @@ def test_the_detector_needs_episodes_of_more_than_one_frame():
 def test_an_even_window_is_refused():
     with pytest.raises(DemoscrubError, match="window must be odd"):
         TemporalOptions(window=2)
+
+
+class Identity:
+    """A stand-in policy whose prediction is the state itself."""
+
+    def predict(self, states, filtered=True):
+        return np.asarray(states)
+
+
+def episodic(actions, predictions, episodes) -> DemoSet:
+    names = ([f"s{i}" for i in range(4)], [f"a{i}" for i in range(4)])
+    return DemoSet(predictions, actions, *names, episodes=episodes)
+
+
+def smooth_errors(seed: int, n_episodes: int = 40, frames: int = 12):
+    """Episodes whose recorded actions run a fraction of a frame off the motion the policy
+    predicts (a policy's errors on a smooth movement lie along it): neighbouring frames err
+    alike, and in the direction of the motion."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames)[None, :, None]
+    phase, speed = rng.uniform(0, 6, (n_episodes, 1, 4)), rng.uniform(0.3, 0.6, (n_episodes, 1, 4))
+    offset = rng.normal(0, 0.3, (n_episodes, 1, 1))
+    predictions = np.sin(phase + speed * t).reshape(-1, 4)
+    actions = np.sin(phase + speed * (t + offset)).reshape(-1, 4)
+    actions = actions + rng.normal(0, 0.05, actions.shape)
+    return actions, predictions, np.repeat(np.arange(n_episodes), frames)
+
+
+def test_the_teacher_sets_the_zero_point_where_neighbouring_frames_err_alike():
+    teacher = episodic(*smooth_errors(seed=3))
+    shift = teacher_shift(Identity(), teacher)
+    assert shift > 0
+    # The teacher's own frames are then flagged at the rule's rate, 2.5 %.
+    scores, _ = lag_scores(teacher.actions, teacher.states, teacher.episodes)
+    assert (scores + shift < 0).mean() <= 0.025 < (scores < 0).mean()
+    # A training set of the same kind, without lags, loses far fewer frames with the shift.
+    train = episodic(*smooth_errors(seed=4))
+    raw = temporal(Identity(), train, train.subset(np.arange(0)))
+    shifted = temporal(Identity(), train, teacher)
+    assert shifted.diagnostics["teacher_shift"] == shift
+    np.testing.assert_allclose(shifted.score, raw.score + shift, rtol=0, atol=1e-12)
+    assert (shifted.score < 0).mean() < 0.5 * (raw.score < 0).mean()
+
+
+def test_where_the_normal_null_holds_the_teacher_moves_nothing_much():
+    teacher = episodic(*moving_episodes(seed=5))  # independent noise from frame to frame
+    scores, _ = lag_scores(teacher.actions, teacher.states, teacher.episodes)
+    shift = teacher_shift(Identity(), teacher)
+    assert shift == max(0.0, -np.quantile(scores, 0.025)) and shift < 0.5
+
+
+def test_a_teacher_without_enough_frames_leaves_the_normal_null():
+    actions, predictions, episodes = smooth_errors(seed=6)
+    single = episodic(actions, predictions, np.arange(len(actions)))  # one frame an episode
+    assert teacher_shift(Identity(), single) == 0.0
+    few = episodic(actions[:36], predictions[:36], episodes[:36])  # 3 episodes, 36 frames
+    assert teacher_shift(Identity(), few) == 0.0

@@ -83,7 +83,7 @@ from demoscrub.detectors.residual import (
     residual_scores,
     tail_scale,
 )
-from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, threshold
+from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, teacher_shift, threshold
 from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.detectors.views import (
     agreement_scores,
@@ -151,7 +151,9 @@ class AutoOptions:
     re-fit, ``group_by`` (``"episode"`` when whole episodes are removed), the cross-validation's
     ``folds``, the forward passes' ``batch_size`` and the ``workers`` re-fits run at once
     (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it) and the
-    ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`), and the most
+    ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`), the ``lag_rule`` of
+    ``temporal``'s zero point (``teacher``: :func:`~demoscrub.detectors.temporal.teacher_shift`
+    on the anchor part; ``gaussian``: the normal null alone, through session 12), and the most
     ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
     11), and the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
     end)."""
@@ -165,12 +167,16 @@ class AutoOptions:
     batch_size: int = 8192
     workers: int | None = None
     outlier_rule: str = "teacher"
+    lag_rule: str = "teacher"
     rounds: int = 3
     race_bound: float | None = RACE_BOUND
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
             raise DemoscrubError(f"unknown outlier rule {self.outlier_rule!r}; expected one of "
+                                 f"{', '.join(OUTLIER_RULES)}")
+        if self.lag_rule not in OUTLIER_RULES:
+            raise DemoscrubError(f"unknown lag rule {self.lag_rule!r}; expected one of "
                                  f"{', '.join(OUTLIER_RULES)}")
         unknown = [c for c in self.candidates if c not in CANDIDATES]
         if unknown or not self.candidates:
@@ -331,8 +337,10 @@ def candidate_scores(
     if has_frames(train):
         predictions = policy.predict(train.states, filtered=False)
         lag, _ = frame_lags(train, predictions)
-        scores["temporal"] = lag
-        scores["temporal+cv"] = np.minimum(lag / threshold(MAX_SHIFT), row / row_tolerance)
+        shift = teacher_shift(policy, anchor) if options.lag_rule == "teacher" else 0.0
+        scores["temporal"] = lag + shift
+        scores["temporal+cv"] = np.minimum((lag + shift) / (threshold(MAX_SHIFT) + shift),
+                                           row / row_tolerance)
         jitter, rough_tolerance = jitter_scores(train, predictions)
         scores["jitter"], rough = jitter, jitter < 0
         scores["jitter+cv"] = np.minimum(jitter / max(rough_tolerance, np.finfo(float).tiny),

@@ -18,7 +18,15 @@ above 1). A frame is flagged when for some d in +-1..``max_shift`` both hold and
     score_t = min_d max(z_0, |m_d| / 2) - z_d
 
 It needs the rows of an episode in time order (as every reader gives them) and says nothing
-about frames that do not move: a still pose looks the same at any lag. Where a moment has several
+about frames that do not move: a still pose looks the same at any lag.
+
+The normal null assumes the residuals of neighbouring frames independent; a policy's errors on a
+smooth motion are not (on the benchmark's small ``sessions`` set with lags, the teacher's own
+frames scored below zero at a rate of 20 %, not 2.5 %). Where the reference set has episodes of
+at least :data:`MIN_TEACHER_FRAMES` frames, the teacher says where the zero point lies: the
+scores of its frames under the same policy (which never saw them), and every score is raised by
+how far their 2.5 % quantile lies below zero (:func:`teacher_shift`), so that the teacher's
+frames are flagged at the rate the rule intends. Where a moment has several
 camera views (rows sharing an episode and a ``frame``, :mod:`demoscrub.detectors.views`), the
 frames are the moments: each moment's median recorded action and mean prediction over its views,
 and every view gets its moment's score.
@@ -43,6 +51,8 @@ from demoscrub.policies.io import TrainedPolicy
 
 #: Frames either way a lag is looked for by default.
 MAX_SHIFT = 3
+#: The fewest reference frames (in episodes of more than one) whose scores set the zero point.
+MIN_TEACHER_FRAMES = 40
 
 
 @dataclass(frozen=True)
@@ -161,6 +171,21 @@ def frame_lags(
     return scores[codes], shifts[codes]
 
 
+def teacher_shift(policy: TrainedPolicy, reference: DemoSet, max_shift: int = MAX_SHIFT,
+                  window: int = 1) -> float:
+    """How far below zero the (1 - 0.975) quantile of the lag scores of the teacher's own frames
+    lies (0 when it does not, or with fewer than :data:`MIN_TEACHER_FRAMES` frames in episodes):
+    added to every score, it makes the teacher's frames flagged at the rate the rule intends."""
+    if not applies(reference):
+        return 0.0
+    predictions = policy.predict(reference.states, filtered=False)
+    actions, predicted, episodes, _ = moment_frames(reference, predictions)
+    if len(actions) < MIN_TEACHER_FRAMES:
+        return 0.0
+    scores, _ = lag_scores(actions, predicted, episodes, max_shift, window)
+    return max(0.0, -float(np.quantile(scores, 1 - OUTLIER_QUANTILE)))
+
+
 def temporal(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -170,17 +195,20 @@ def temporal(
     seed: int = 0,
     quiet: bool = True,
 ) -> Scores:
-    """score_t (module docstring) from the policy's own predictions; the reference set is only
-    matched to the training set, and no random choice is made."""
+    """score_t (module docstring) from the policy's own predictions, raised by the teacher's
+    :func:`teacher_shift` on the reference set; no random choice is made."""
     options = options or TemporalOptions()
     train.check_compatible(reference)
     require_frames(train, "temporal")
     start = time.perf_counter()
     predictions = policy.predict(train.states, filtered=False)
     scores, shifts = frame_lags(train, predictions, options.max_shift, options.window)
+    teacher = teacher_shift(policy, reference, options.max_shift, options.window)
+    scores = scores + teacher
     flagged = shifts[scores < 0]
     diagnostics = {
         "threshold": threshold(options.max_shift),
+        "teacher_shift": teacher,
         "n_negative": int(len(flagged)),
         "n_train": len(train),
         "shifts": {int(d): int((flagged == d).sum()) for d in np.unique(flagged)},
