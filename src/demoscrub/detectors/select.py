@@ -12,7 +12,8 @@ nothing fitted to any benchmark:
    ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
    and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance;
    with episodes of several frames the lag detector ``temporal``
-   (:mod:`demoscrub.detectors.temporal`) and ``temporal+cv`` likewise, and the careless
+   (:mod:`demoscrub.detectors.temporal`, its zero point set by the teacher's frames of the
+   anchor part) and ``temporal+cv`` likewise, and the careless
    operators' ``jitter`` (:mod:`demoscrub.detectors.jitter`) and ``jitter+cv``; with several
    camera views of a moment ``views``, ``views+cv`` and ``cv-moment``
    (:mod:`demoscrub.detectors.views`), a view the others contradict removed by every proposal;
