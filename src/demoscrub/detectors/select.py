@@ -137,7 +137,7 @@ CONTRADICTED_MARGIN = 100.0
 #: end. Between this pause and 100 iterations a proposal's distance to the best moved by at most
 #: 1.7 standard errors on the benchmark's small ``sessions`` and ``mocap`` sets and the
 #: 10,000-row set of ``benchmarks/clean_stages.py`` (31 sets), and no choice changed at 3 or 4
-#: (benchmarks/README.md, "Re-fits stopped early").
+#: (benchmarks/README.md, "Session 13: the proposals' re-fits raced").
 RACE_ITER = LBFGS_CHUNK
 RACE_BOUND = 4.0
 #: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
