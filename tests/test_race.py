@@ -23,6 +23,7 @@ from demoscrub.detectors.select import (
     split_reference,
     validation_clusters,
 )
+from demoscrub.detectors.temporal import teacher_shift
 from demoscrub.pipeline import fit_policy
 from demoscrub.policies.derivation import LBFGS_CHUNK
 from demoscrub.policies.fit import StagedRefit, policy_l2, refit_model
@@ -140,6 +141,13 @@ def test_the_race_leaves_autos_choice_and_scores_as_they_were(problem):
         return next(line for line in _choice_lines(diagnostics) if "validation loss:" in line)
 
     assert losses_line(d) == losses_line(w)
+    # The teacher's frames set temporal's zero point, and clean says so when they move it.
+    anchor, _ = split_reference(ref, AutoOptions().validation_share, 0)
+    assert d["lag_shift"] == teacher_shift(policy, anchor)
+    said = "temporal's zero point was raised by" in lines
+    assert said == (d["lag_shift"] > 0)
+    raised = "\n".join(_choice_lines({**d, "lag_shift": 1.5}))
+    assert "temporal's zero point was raised by 1.50 to their 2.5 % quantile" in raised
 
 
 def test_a_race_bound_must_be_positive():

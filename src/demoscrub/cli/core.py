@@ -871,6 +871,10 @@ def _choice_lines(d: dict) -> list[str]:
                      f"as rough from frame to frame as a careless operator's: removing them did "
                      f"not earn its place on the held-out reference (--detector jitter removes "
                      f"them)")
+    if d.get("lag_shift", 0.0) > 0:
+        lines.append(f"  the teacher's own frames score as lagged more often than the normal rule "
+                     f"allows: temporal's zero point was raised by {d['lag_shift']:.2f} to "
+                     f"their 2.5 % quantile (--detector temporal uses it too)")
     scale = d.get("tolerance_scale", 1.0)
     if scale > 1.0:
         lines.append(f"  the teacher's held-out losses are {scale:.2f}x as heavy-tailed as the "

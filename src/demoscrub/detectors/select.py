@@ -236,14 +236,16 @@ class CandidateScores(dict):
     widened by (:func:`~demoscrub.detectors.residual.tail_scale`; 1 without validation rows) and
     the rows the camera views ``contradicted`` (:func:`~demoscrub.detectors.views.contradictions`;
     None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores,
-    and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames), and
-    the kinematic check's ``misfit_squared`` (None off the Nao layout)."""
+    and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames), the
+    kinematic check's ``misfit_squared`` (None off the Nao layout), and how far the teacher's
+    frames raised ``temporal``'s zero point, ``lag_shift``."""
 
     tolerance_scale: float = 1.0
     contradicted: np.ndarray | None = None
     agreement: np.ndarray | None = None
     rough: np.ndarray | None = None
     misfit_squared: np.ndarray | None = None
+    lag_shift: float = 0.0
 
 
 def contradicted_first(values: np.ndarray, contradicted: np.ndarray,
@@ -326,6 +328,7 @@ def candidate_scores(
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
     codes = moments(train)
     contradicted = rough = None
+    shift = 0.0
     if codes is not None:
         agreement, agreement_tolerance = agreement_scores(train.actions, codes)
         contradicted = contradictions(agreement, agreement_tolerance, codes)
@@ -354,7 +357,7 @@ def candidate_scores(
         )
     chosen = CandidateScores({name: scores[name] for name in options.candidates if name in scores})
     chosen.tolerance_scale, chosen.rough = scale, rough
-    chosen.misfit_squared = misfit_squared
+    chosen.misfit_squared, chosen.lag_shift = misfit_squared, shift
     if contradicted is not None and contradicted.any() and "views" in options.candidates:
         chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
@@ -591,8 +594,9 @@ class Round:
     rows, validation ``losses``), the ``chosen`` key with its re-fitted ``model``, its
     detector ``name`` and ``alpha``, the ``settled`` rows every proposal removed and the
     ``rough`` ones, what a later round reuses: the ``tolerance_scale`` and the kinematic
-    ``misfit_squared``, and the proposals whose re-fits ``stopped`` early
-    (:func:`refit_proposals`; their losses are those at the pause)."""
+    ``misfit_squared``, the proposals whose re-fits ``stopped`` early
+    (:func:`refit_proposals`; their losses are those at the pause) and ``temporal``'s
+    ``lag_shift``."""
 
     rows: np.ndarray
     scores: dict
@@ -608,6 +612,7 @@ class Round:
     tolerance_scale: float
     misfit_squared: np.ndarray | None
     stopped: set = frozenset()
+    lag_shift: float = 0.0
 
     def reused(self, kept: np.ndarray) -> dict:
         """What the next round, on the ``kept`` rows, takes over from this one."""
@@ -671,6 +676,7 @@ def choice_round(
                               **(reused or {}))
     labels = demos.labels(options.group_by) if options.group_by else None
     scale, rough, squared = scores.tolerance_scale, scores.rough, scores.misfit_squared
+    lag_shift = scores.lag_shift
     settled = scores.contradicted if labels is None else None
     if settled is not None:  # the views prove these wrong: every proposal removes them
         scores = {name: contradicted_first(values, settled, scores.agreement)
@@ -692,7 +698,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     model = models[list(masks).index(chosen)]  # the next round's theta_hat
     return Round(rows, dict(scores), proposals, masks, losses, model, chosen, name, alpha,
-                 settled, rough, scale, squared, stopped)
+                 settled, rough, scale, squared, stopped, lag_shift)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -795,6 +801,7 @@ def auto(
         "race_iter": RACE_ITER,
         "race_bound": options.race_bound,
         "tolerance_scale": rounds[0].tolerance_scale,
+        "lag_shift": rounds[0].lag_shift,
         "n_contradicted": sum(0 if r.settled is None else int(r.settled.sum()) for r in rounds),
         **_rough_kept(judged.rough, judged.masks[judged.chosen],
                       None if train.episodes is None else train.episodes[judged.rows]),
