@@ -134,7 +134,7 @@ CONTRADICTED_MARGIN = 100.0
 #: After how many of their L-BFGS iterations the proposals' re-fits are compared (a pause of the
 #: optimiser that changes none of its iterations), and how far behind the best one, in standard
 #: errors of the paired validation differences, a re-fit may be then and still be taken to the
-#: end. Between this pause and 100 iterations a proposal's distance to the best moved by at most
+#: end. Between this pause and 100 iterations a proposal came closer to the best by at most
 #: 1.7 standard errors on the benchmark's small ``sessions`` and ``mocap`` sets and the
 #: 10,000-row set of ``benchmarks/clean_stages.py`` (31 sets), and no choice changed at 3 or 4
 #: (benchmarks/README.md, "Session 13: the proposals' re-fits raced").
