@@ -42,11 +42,18 @@ def test_table_has_a_row_per_detector_with_consistent_counts(table):
 
 
 def test_table_is_deterministic(table):
+    """The same rows removed and the same figures; floating-point sums may differ in their last
+    bits when the tests before this one leave another thread count to reduce them with."""
     again = detector_table(regimes=("sessions",), shares=(0.32,), small=True, policy="linear")
     timing = ["seconds", "derive_seconds"]
-    np.testing.assert_array_equal(
-        again.drop(columns=timing).to_numpy(), table.drop(columns=timing).to_numpy()
-    )
+    first, second = table.drop(columns=timing), again.drop(columns=timing)
+    assert list(first.columns) == list(second.columns)
+    for column in first.columns:
+        a, b = first[column].to_numpy(), second[column].to_numpy()
+        if first[column].dtype.kind == "f":
+            np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12, err_msg=column)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=column)
 
 
 def test_clean_training_set_has_no_oracle_to_beat():
