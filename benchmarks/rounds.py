@@ -55,14 +55,16 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
-              as_clean=False, stop=False, alphas=None, lag_rules=False) -> list[dict]:
+              as_clean=False, stop=False, alphas=None, lag_rules=False,
+              kinematic_rules=False) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
     stopped early on the anchor half of the reference set (the one `auto` splits off);
     ``alphas``: instead of once against rounds, `auto` (``most_rounds``) with its own alphas
     against these; ``lag_rules``: `auto` (``most_rounds``) with `temporal`'s normal null
-    against its teacher-calibrated zero point."""
+    against its teacher-calibrated zero point; ``kinematic_rules``: `auto` (``most_rounds``) with
+    the kinematic chi-square rule against its tolerance widened to the teacher's tail."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -94,6 +96,10 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
         options = AutoOptions(rounds=most_rounds)
         variants = [("lag gaussian", replace(options, lag_rule="gaussian"), base),
                     ("lag teacher", replace(options, lag_rule="teacher"), base)]
+    if kinematic_rules:
+        options = AutoOptions(rounds=most_rounds)
+        variants = [("kinematic gaussian", replace(options, kinematic_rule="gaussian"), base),
+                    ("kinematic teacher", replace(options, kinematic_rule="teacher"), base)]
     rows = []
     for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
@@ -129,6 +135,8 @@ def main() -> None:
                         help="compare auto's alphas with these, both with --rounds")
     parser.add_argument("--lag-rules", action="store_true",
                         help="compare temporal's normal null with the teacher's zero point")
+    parser.add_argument("--kinematic-rules", action="store_true",
+                        help="compare the kinematic chi-square rule with the teacher's tail")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -145,7 +153,8 @@ def main() -> None:
             rows += study_set(regime, errors, share, seed, args.policy, args.rounds,
                               small=not args.full, as_clean=args.as_clean,
                               stop=args.stop_early, alphas=args.alphas,
-                              lag_rules=args.lag_rules)
+                              lag_rules=args.lag_rules,
+                              kinematic_rules=args.kinematic_rules)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

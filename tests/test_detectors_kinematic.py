@@ -9,11 +9,14 @@ import torch
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.kinematic import (
+    MIN_TEACHER_ROWS,
+    KinematicOptions,
     _jacobian,
     _project,
     kinematic,
     limb_directions,
     misfit,
+    teacher_scale,
 )
 from demoscrub.errors import DemoscrubError
 from demoscrub.experiments.behaviours import sample_behaviours, sample_poses
@@ -57,7 +60,10 @@ def test_the_detector_scores_the_wrong_rows_lowest(poses):
     actions = poses.copy()
     actions[:5] = np.roll(poses, 7, axis=0)[:5]
     train = DemoSet(states, actions, list(STATE_NAMES), list(ACTION_NAMES))
-    scores = kinematic(None, train, train).score
+    teacher = DemoSet(exact_keypoints(poses, seed=8)
+                      + np.random.default_rng(9).normal(0, 1.0, (60, 12)), poses.copy(),
+                      list(STATE_NAMES), list(ACTION_NAMES))
+    scores = kinematic(None, train, teacher).score
     assert set(np.argsort(scores)[:5]) == set(range(5))
     assert (scores[:5] < 0).all() and np.mean(scores[5:] > 0) > 0.9
 
@@ -100,3 +106,81 @@ def test_the_rotations_derivative_by_hand_is_forward_mode_autodiffs():
             direction[:, j] = 1.0
             want = jvp(_rotation_t, (axis,), (direction,))[1]
             torch.testing.assert_close(got[j], want, rtol=1e-12, atol=1e-14)
+
+
+def heavy_tailed_rows(poses: np.ndarray, seed: int) -> DemoSet:
+    """The poses' exact key joints with Student-t (3 degrees of freedom) detection noise: a tail
+    heavier than the chi-square rule's."""
+    noise = np.random.default_rng(seed).standard_t(3, (len(poses), 12))
+    return DemoSet(exact_keypoints(poses, seed) + 2.0 * noise, poses.copy(), list(STATE_NAMES),
+                   list(ACTION_NAMES))
+
+
+@pytest.fixture(scope="module")
+def many_poses():
+    rng = np.random.default_rng(3)
+    return sample_poses(sample_behaviours(400, rng), rng)
+
+
+def test_the_teachers_tail_sets_the_tolerance_at_their_own_quantile(many_poses):
+    teacher = heavy_tailed_rows(many_poses[:200], seed=4)
+    train = heavy_tailed_rows(many_poses[200:], seed=5)
+    widened = kinematic(None, train, teacher)
+    rule = kinematic(None, train, teacher, KinematicOptions(outlier_rule="gaussian"))
+    assert widened.diagnostics["tolerance_scale"] > 1.0
+    assert rule.diagnostics["tolerance_scale"] == 1.0
+    ours, theirs = misfit(train.states, train.actions) ** 2, misfit(
+        teacher.states, teacher.actions) ** 2
+    expected = np.median(ours) * np.quantile(theirs, 0.975) / np.median(theirs)
+    assert widened.diagnostics["tolerance"] == pytest.approx(expected, rel=1e-9)
+    assert (widened.score < 0).sum() < (rule.score < 0).sum()
+    # The teacher judged against itself: no more than its own 2.5 % tail is flagged.
+    own = kinematic(None, teacher, teacher).score
+    assert 0 < (own < 0).sum() <= np.ceil(0.025 * len(teacher))
+
+
+def test_too_few_teacher_rows_keep_the_rule(many_poses):
+    teacher = heavy_tailed_rows(many_poses[: MIN_TEACHER_ROWS - 1], seed=4)
+    train = heavy_tailed_rows(many_poses[200:], seed=5)
+    assert teacher_scale(teacher) == 1.0
+    assert kinematic(None, train, teacher).diagnostics["tolerance_scale"] == 1.0
+
+
+def test_an_unknown_outlier_rule_is_refused():
+    with pytest.raises(DemoscrubError, match="unknown outlier rule 'median'"):
+        KinematicOptions(outlier_rule="median")
+
+
+def test_auto_widens_the_kinematic_tolerance_by_every_reference_rows_misfits(many_poses):
+    from dataclasses import replace
+
+    from demoscrub.detectors.kinematic import scores_of_misfit
+    from demoscrub.detectors.select import AutoOptions, candidate_scores, split_reference
+    from demoscrub.pipeline import fit_policy
+
+    teacher = heavy_tailed_rows(many_poses[:200], seed=4)
+    train = heavy_tailed_rows(many_poses[200:], seed=5)
+    policy, _ = fit_policy(train, "linear")
+    anchor, validation = split_reference(teacher, 0.5, seed=0)
+    options = AutoOptions(candidates=("cv-residual", "kinematic", "kinematic+cv"))
+    taught = candidate_scores(policy, train, anchor, options, 0, True, validation)
+    rule = candidate_scores(policy, train, anchor, replace(options, kinematic_rule="gaussian"),
+                            0, True, validation)
+    scale = teacher_scale(teacher)
+    assert scale > 1.0 and taught.kinematic_scale == pytest.approx(scale, rel=1e-12)
+    assert rule.kinematic_scale == 1.0
+    squared = misfit(train.states, train.actions) ** 2
+    np.testing.assert_allclose(taught["kinematic"], scores_of_misfit(squared, scale)[0],
+                               rtol=1e-12)
+    np.testing.assert_allclose(rule["kinematic"], scores_of_misfit(squared)[0], rtol=1e-12)
+    # The residual share is the teacher's tail's alone: the widening moves only the kinematic part.
+    np.testing.assert_array_equal(taught["cv-residual"], rule["cv-residual"])
+    assert (taught["kinematic+cv"] < 0).sum() < (rule["kinematic+cv"] < 0).sum()
+
+
+def test_auto_refuses_an_unknown_rule_naming_which():
+    from demoscrub.detectors.select import AutoOptions
+
+    for field, kind in (("lag_rule", "lag"), ("kinematic_rule", "kinematic")):
+        with pytest.raises(DemoscrubError, match=f"unknown {kind} rule 'median'"):
+            AutoOptions(**{field: "median"})

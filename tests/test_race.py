@@ -61,12 +61,14 @@ def test_a_refit_paused_at_the_optimisers_chunks_is_the_uninterrupted_refit(prob
     assert not all(torch.equal(a, b) for a, b in zip(seen[0], seen[-1], strict=True))
     assert all(torch.equal(a, b) for a, b in zip(before, parameters(policy.module), strict=True))
     assert staged.iterations == sum(stages)
+    assert not staged.finished  # a budget of 100-150 iterations stops short of convergence
 
 
 def test_an_estimators_refit_is_whole_at_once():
     train, _, _ = make_sets(n_train=120, n_ref=40, bad_frac=0.1, seed=0)
     policy, _ = fit_policy(train, "knn", seed=0)
     staged = StagedRefit(policy.module, train.states[:80], train.actions[:80], l2=0.0)
+    assert staged.finished  # nothing a pause could save
     staged.advance(RACE_ITER)
     assert staged.iterations == 0
     np.testing.assert_array_equal(staged.model().predict(train.states),

@@ -164,7 +164,8 @@ def influence_options(f):
         help="--detector auto: the residual candidates' loss tolerance; teacher (default) "
         "widens the chi-square rule to the tail of the teacher's own held-out losses, so that "
         "rows fitted as well as the teacher's are kept; gaussian takes the chi-square rule "
-        "alone, and removes hard rows too where that helps the policy.",
+        "alone, and removes hard rows too where that helps the policy. --detector auto and "
+        "kinematic: the kinematic tolerance likewise, by the teacher's own misfits.",
     )(f)
     f = click.option(
         "--rounds",
@@ -880,6 +881,11 @@ def _choice_lines(d: dict) -> list[str]:
         lines.append(f"  the teacher's held-out losses are {scale:.2f}x as heavy-tailed as the "
                      f"chi-square rule assumes: the residual tolerances were widened by it "
                      f"(--outlier-rule gaussian keeps the rule)")
+    kinematic = d.get("kinematic_scale", 1.0)
+    if kinematic > 1.0:
+        lines.append(f"  the teacher's key joints misfit their angles {kinematic:.2f}x as "
+                     f"heavy-tailed as the chi-square rule assumes: the kinematic tolerance was "
+                     f"widened by it (--outlier-rule gaussian keeps the rule)")
     return lines
 
 

@@ -11,7 +11,13 @@ camera and body can explain is the misfit:
     e_n = RMS residual / half shoulder width,   score_n = tau_k - e_n^2
 
 with tau_k the chi-square outlier tolerance (:mod:`demoscrub.detectors.residual`) of e^2 with the
-fit's 4 residual degrees of freedom. It needs no policy: wrong or mirrored actions, an offset on a
+fit's 4 residual degrees of freedom. No human body is a Nao's and no pose estimator is exact, so
+correct rows misfit with a heavier tail than the chi-square rule assumes: on the benchmark's small
+sets it flagged 7-12 % of the clean rows where it intends 2.5 %. The teacher's reference rows say
+how heavy the tail is (they need no policy either): with at least :data:`MIN_TEACHER_ROWS` of them,
+tau_k is widened by :func:`~demoscrub.detectors.residual.tail_scale` of their e^2 (``teacher``, the
+default of ``outlier_rule``; ``gaussian`` keeps the rule), so that the training rows misfitting no
+worse than the teacher's own are kept. It needs no policy: wrong or mirrored actions, an offset on a
 joint, a careless operator, and pose-estimator errors in the state (left/right swaps, a joint
 snapped to the other arm) all break the agreement; a lag of a few frames of a slow motion does not.
 """
@@ -26,7 +32,7 @@ import torch
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
-from demoscrub.detectors.residual import outlier_tolerance
+from demoscrub.detectors.residual import outlier_tolerance, tail_scale
 from demoscrub.errors import DemoscrubError
 from demoscrub.nao.kinematics import forward_kinematics
 from demoscrub.policies.io import TrainedPolicy
@@ -34,16 +40,26 @@ from demoscrub.policies.nao_imitation import ACTION_NAMES, STATE_NAMES
 
 #: Coordinates observed minus camera and body numbers fitted.
 RESIDUAL_DOF = 12 - 8
+#: The fewest reference rows whose misfits widen the tolerance (their 97.5 % quantile is read).
+MIN_TEACHER_ROWS = 40
+#: ``teacher``: the tolerance widened to the tail of the teacher's misfits; ``gaussian``: the
+#: chi-square rule alone (through session 13).
+OUTLIER_RULES = ("teacher", "gaussian")
 
 
 @dataclass(frozen=True)
 class KinematicOptions:
-    """``iterations`` of Levenberg-Marquardt per demonstration."""
+    """``iterations`` of Levenberg-Marquardt per demonstration, and the ``outlier_rule`` of the
+    tolerance (:data:`OUTLIER_RULES`)."""
 
     iterations: int = 40
+    outlier_rule: str = "teacher"
 
     def __post_init__(self) -> None:
         positive("iterations", self.iterations)
+        if self.outlier_rule not in OUTLIER_RULES:
+            raise DemoscrubError(f"unknown outlier rule {self.outlier_rule!r}; expected one of "
+                                 f"{', '.join(OUTLIER_RULES)}")
 
 
 def applies(train: DemoSet) -> bool:
@@ -228,15 +244,28 @@ def misfit(states: np.ndarray, angles: np.ndarray, iterations: int = 40) -> np.n
     return (torch.sqrt(best / 12) / half).numpy()
 
 
-def kinematic_scores(states: np.ndarray, actions: np.ndarray, iterations: int = 40):
-    """(tau_k - e_n^2 for every demonstration, tau_k)."""
-    return scores_of_misfit(misfit(states, actions, iterations) ** 2)
+def kinematic_scores(states: np.ndarray, actions: np.ndarray, iterations: int = 40,
+                     scale: float = 1.0):
+    """(tau_k - e_n^2 for every demonstration, tau_k), tau_k widened by ``scale``."""
+    return scores_of_misfit(misfit(states, actions, iterations) ** 2, scale)
 
 
-def scores_of_misfit(squared: np.ndarray) -> tuple[np.ndarray, float]:
-    """(tau_k - e_n^2, tau_k) from the squared misfits e_n^2 of the demonstrations judged."""
-    tolerance = outlier_tolerance(squared, RESIDUAL_DOF)
+def scores_of_misfit(squared: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, float]:
+    """(tau_k - e_n^2, tau_k) from the squared misfits e_n^2 of the demonstrations judged, the
+    chi-square tolerance widened by ``scale`` (:func:`teacher_scale`)."""
+    tolerance = scale * outlier_tolerance(squared, RESIDUAL_DOF)
     return tolerance - squared, tolerance
+
+
+def teacher_scale(*references: DemoSet, iterations: int = 40) -> float:
+    """How much heavier-tailed than the chi-square rule the teacher's own squared misfits (of
+    every row of ``references``) are (:func:`~demoscrub.detectors.residual.tail_scale`, at
+    least 1); 1 with fewer than :data:`MIN_TEACHER_ROWS` rows, or off the Nao layout."""
+    sets = [r for r in references if applies(r)]
+    if sum(len(r) for r in sets) < MIN_TEACHER_ROWS or len(sets) < len(references):
+        return 1.0
+    squared = np.concatenate([misfit(r.states, r.actions, iterations) ** 2 for r in sets])
+    return tail_scale(squared, RESIDUAL_DOF)
 
 
 def kinematic(
@@ -248,8 +277,9 @@ def kinematic(
     seed: int = 0,
     quiet: bool = True,
 ) -> Scores:
-    """tau_k - e_n^2 (module docstring). The policy and the reference set are not used; the
-    score makes no random choice."""
+    """tau_k - e_n^2 (module docstring), tau_k widened to the tail of the reference rows' own
+    misfits under the ``teacher`` rule. The policy is not used; the score makes no random
+    choice."""
     options = options or KinematicOptions()
     if not applies(train):
         raise DemoscrubError(
@@ -257,9 +287,12 @@ def kinematic(
             f"{', '.join(STATE_NAMES[:2])}, ...; actions {', '.join(ACTION_NAMES[:2])}, ...)"
         )
     start = time.perf_counter()
-    scores, tolerance = kinematic_scores(train.states, train.actions, options.iterations)
+    teacher = options.outlier_rule == "teacher"
+    scale = teacher_scale(reference, iterations=options.iterations) if teacher else 1.0
+    scores, tolerance = kinematic_scores(train.states, train.actions, options.iterations, scale)
     diagnostics = {
         "tolerance": tolerance,
+        "tolerance_scale": scale,
         "n_negative": int((scores < 0).sum()),
         "n_train": len(train),
         "seconds": {"total": time.perf_counter() - start},

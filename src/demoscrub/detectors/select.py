@@ -29,6 +29,10 @@ nothing fitted to any benchmark:
    ``mocap`` sets this cut what clean sets lose from 15.5 % to 1.25 % and raised the precision
    of removal from 0.56 to 0.77; on generated ``sessions`` sets it recovered less of the PCR
    gap with errors present (0.39 against 0.56; benchmarks/README.md, session 10).
+   The kinematic tolerance is widened the same way by the tail of the teacher's own misfits,
+   every reference row's (:func:`~demoscrub.detectors.kinematic.teacher_scale`): on the small
+   sets the chi-square rule flagged 7-12 % of the clean rows where it intends 2.5 %, the
+   widened one 0.4-3.0 %.
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
@@ -76,7 +80,7 @@ from demoscrub.detectors.crossval import (
 )
 from demoscrub.detectors.forest import cv_forest
 from demoscrub.detectors.jitter import jitter_scores
-from demoscrub.detectors.kinematic import applies, misfit, scores_of_misfit
+from demoscrub.detectors.kinematic import applies, misfit, scores_of_misfit, teacher_scale
 from demoscrub.detectors.pooled import episode_scores
 from demoscrub.detectors.residual import (
     demonstration_losses,
@@ -154,7 +158,10 @@ class AutoOptions:
     (default :func:`~demoscrub.fits.default_workers`; the choice does not depend on it) and the
     ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`), the ``lag_rule`` of
     ``temporal``'s zero point (``teacher``: :func:`~demoscrub.detectors.temporal.teacher_shift`
-    on the anchor part; ``gaussian``: the normal null alone, through session 12), and the most
+    on the anchor part; ``gaussian``: the normal null alone, through session 12), the
+    ``kinematic_rule`` of the kinematic tolerance (``teacher``:
+    :func:`~demoscrub.detectors.kinematic.teacher_scale` on every reference row; ``gaussian``:
+    the chi-square rule alone, through session 13), and the most
     ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
     11), and the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
     end)."""
@@ -169,6 +176,7 @@ class AutoOptions:
     workers: int | None = None
     outlier_rule: str = "teacher"
     lag_rule: str = "teacher"
+    kinematic_rule: str = "teacher"
     rounds: int = 3
     race_bound: float | None = RACE_BOUND
 
@@ -176,9 +184,10 @@ class AutoOptions:
         if self.outlier_rule not in OUTLIER_RULES:
             raise DemoscrubError(f"unknown outlier rule {self.outlier_rule!r}; expected one of "
                                  f"{', '.join(OUTLIER_RULES)}")
-        if self.lag_rule not in OUTLIER_RULES:
-            raise DemoscrubError(f"unknown lag rule {self.lag_rule!r}; expected one of "
-                                 f"{', '.join(OUTLIER_RULES)}")
+        for kind, rule in (("lag", self.lag_rule), ("kinematic", self.kinematic_rule)):
+            if rule not in OUTLIER_RULES:
+                raise DemoscrubError(f"unknown {kind} rule {rule!r}; expected one of "
+                                     f"{', '.join(OUTLIER_RULES)}")
         unknown = [c for c in self.candidates if c not in CANDIDATES]
         if unknown or not self.candidates:
             raise DemoscrubError(
@@ -237,10 +246,12 @@ class CandidateScores(dict):
     the rows the camera views ``contradicted`` (:func:`~demoscrub.detectors.views.contradictions`;
     None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores,
     and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames), the
-    kinematic check's ``misfit_squared`` (None off the Nao layout), and how far the teacher's
-    frames raised ``temporal``'s zero point, ``lag_shift``."""
+    kinematic check's ``misfit_squared`` (None off the Nao layout) and the widening of its
+    tolerance, ``kinematic_scale``, and how far the teacher's frames raised ``temporal``'s zero
+    point, ``lag_shift``."""
 
     tolerance_scale: float = 1.0
+    kinematic_scale: float = 1.0
     contradicted: np.ndarray | None = None
     agreement: np.ndarray | None = None
     rough: np.ndarray | None = None
@@ -291,13 +302,16 @@ def candidate_scores(
     validation: DemoSet | None = None,
     tolerance_scale: float | None = None,
     misfit_squared: np.ndarray | None = None,
+    kinematic_scale: float | None = None,
 ) -> CandidateScores:
     """Every candidate's scores, from one cross-validation against ``anchor``. With
     ``validation`` (reference demonstrations no fit sees), the loss tolerances of the residual
     candidates are widened to the tail the teacher's own held-out losses show
     (:func:`teacher_tail`; module docstring, step 2), or by ``tolerance_scale`` when given (a
     later round's: the teacher's tail does not depend on the training set); the kinematic
-    check's squared misfits ``misfit_squared`` likewise (it needs no policy)."""
+    check's squared misfits ``misfit_squared`` likewise (it needs no policy), and the widening
+    of its tolerance to the tail of the teacher's own misfits (every reference row: anchor and
+    validation), ``kinematic_scale``."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
     scale = 1.0 if not widen else (
@@ -321,7 +335,11 @@ def candidate_scores(
     if applies(train):
         if misfit_squared is None:
             misfit_squared = misfit(train.states, train.actions) ** 2
-        kinematic, tolerance = scores_of_misfit(misfit_squared)
+        if kinematic_scale is None:
+            teacher = (anchor,) if validation is None else (anchor, validation)
+            kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
+                               else 1.0)
+        kinematic, tolerance = scores_of_misfit(misfit_squared, kinematic_scale)
         scores["kinematic"] = kinematic
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
@@ -358,6 +376,7 @@ def candidate_scores(
     chosen = CandidateScores({name: scores[name] for name in options.candidates if name in scores})
     chosen.tolerance_scale, chosen.rough = scale, rough
     chosen.misfit_squared, chosen.lag_shift = misfit_squared, shift
+    chosen.kinematic_scale = 1.0 if kinematic_scale is None else kinematic_scale
     if contradicted is not None and contradicted.any() and "views" in options.candidates:
         chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
@@ -442,8 +461,7 @@ def refit_proposals(
     best = losses[min(range(len(masks)), key=lambda i: losses[i].mean())]
     going = []
     for i, (fit, loss, _) in enumerate(paused):
-        unfinished = fit.steps is not None and not fit.steps.descent.stopped
-        if i and unfinished and behind(loss, best, clusters) > options.race_bound:
+        if i and not fit.finished and behind(loss, best, clusters) > options.race_bound:
             stopped[i], models[i] = True, None
             if done:
                 done()
@@ -594,8 +612,8 @@ class Round:
     rows, validation ``losses``), the ``chosen`` key with its re-fitted ``model``, its
     detector ``name`` and ``alpha``, the ``settled`` rows every proposal removed and the
     ``rough`` ones, what a later round reuses: the ``tolerance_scale`` and the kinematic
-    ``misfit_squared``, the proposals whose re-fits ``stopped`` early
-    (:func:`refit_proposals`; their losses are those at the pause) and ``temporal``'s
+    ``misfit_squared`` with its ``kinematic_scale``, the proposals whose re-fits ``stopped``
+    early (:func:`refit_proposals`; their losses are those at the pause) and ``temporal``'s
     ``lag_shift``."""
 
     rows: np.ndarray
@@ -613,13 +631,15 @@ class Round:
     misfit_squared: np.ndarray | None
     stopped: set = frozenset()
     lag_shift: float = 0.0
+    kinematic_scale: float = 1.0
 
     def reused(self, kept: np.ndarray) -> dict:
         """What the next round, on the ``kept`` rows, takes over from this one."""
         squared = self.misfit_squared
         if squared is not None:
             squared = squared[np.searchsorted(self.rows, kept)]
-        return {"tolerance_scale": self.tolerance_scale, "misfit_squared": squared}
+        return {"tolerance_scale": self.tolerance_scale, "misfit_squared": squared,
+                "kinematic_scale": self.kinematic_scale}
 
     @property
     def removed(self) -> np.ndarray:
@@ -676,7 +696,7 @@ def choice_round(
                               **(reused or {}))
     labels = demos.labels(options.group_by) if options.group_by else None
     scale, rough, squared = scores.tolerance_scale, scores.rough, scores.misfit_squared
-    lag_shift = scores.lag_shift
+    lag_shift, kinematic_scale = scores.lag_shift, scores.kinematic_scale
     settled = scores.contradicted if labels is None else None
     if settled is not None:  # the views prove these wrong: every proposal removes them
         scores = {name: contradicted_first(values, settled, scores.agreement)
@@ -698,7 +718,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     model = models[list(masks).index(chosen)]  # the next round's theta_hat
     return Round(rows, dict(scores), proposals, masks, losses, model, chosen, name, alpha,
-                 settled, rough, scale, squared, stopped, lag_shift)
+                 settled, rough, scale, squared, stopped, lag_shift, kinematic_scale)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -801,6 +821,7 @@ def auto(
         "race_iter": RACE_ITER,
         "race_bound": options.race_bound,
         "tolerance_scale": rounds[0].tolerance_scale,
+        "kinematic_scale": rounds[0].kinematic_scale,
         "lag_shift": rounds[0].lag_shift,
         "n_contradicted": sum(0 if r.settled is None else int(r.settled.sum()) for r in rounds),
         **_rough_kept(judged.rough, judged.masks[judged.chosen],

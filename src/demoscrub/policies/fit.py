@@ -188,6 +188,12 @@ class StagedRefit:
         """L-BFGS iterations taken so far (0 for a fit with none)."""
         return 0 if self.steps is None else self.steps.iterations
 
+    @property
+    def finished(self) -> bool:
+        """Whether no further iteration can change the re-fit: fitted in full at once, or
+        L-BFGS converged or stalled."""
+        return self.steps is None or self.steps.descent.stopped
+
     def advance(self, iterations: int) -> None:
         """Up to ``iterations`` more L-BFGS iterations (none left to a fit in full)."""
         if self.steps is not None:
