@@ -295,6 +295,28 @@ def test_the_outlier_rule_widens_to_the_teachers_tail_unless_gaussian_is_asked_f
     assert "has no option 'outlier_rule'" in done.output
 
 
+def test_kinematic_widens_its_tolerance_by_the_teachers_misfits_unless_gaussian(tmp_path):
+    from test_detectors_kinematic import heavy_tailed_rows
+
+    from demoscrub.experiments.behaviours import sample_behaviours, sample_poses
+
+    rng = np.random.default_rng(3)
+    poses = sample_poses(sample_behaviours(300, rng), rng)
+    write_demoset(heavy_tailed_rows(poses[100:], seed=5), tmp_path / "train.csv")
+    write_demoset(heavy_tailed_rows(poses[:100], seed=4), tmp_path / "ref.csv")
+    args = ("clean", tmp_path / "train.csv", tmp_path / "ref.csv", "--policy", "linear",
+            "--detector", "kinematic", "--json")
+    negative = {}
+    for rule in ("teacher", "gaussian"):
+        done = run(*args, "--outlier-rule", rule, "--out", tmp_path / f"{rule}.csv")
+        assert done.exit_code == 0, done.output
+        diagnostics = json.loads(done.output)["diagnostics"]
+        negative[rule] = diagnostics["n_negative"]
+        scale = diagnostics["tolerance_scale"]
+        assert (scale > 1.0) if rule == "teacher" else scale == 1.0
+    assert negative["teacher"] < negative["gaussian"]
+
+
 def test_the_outlier_rules_offered_are_the_ones_auto_knows():
     from demoscrub.detectors.select import OUTLIER_RULES
 

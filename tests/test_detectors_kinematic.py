@@ -151,7 +151,7 @@ def test_an_unknown_outlier_rule_is_refused():
         KinematicOptions(outlier_rule="median")
 
 
-def test_auto_widens_the_kinematic_tolerance_by_every_reference_rows_misfits(many_poses):
+def test_auto_can_widen_the_kinematic_tolerance_by_every_reference_rows_misfits(many_poses):
     from dataclasses import replace
 
     from demoscrub.detectors.kinematic import scores_of_misfit
@@ -163,9 +163,10 @@ def test_auto_widens_the_kinematic_tolerance_by_every_reference_rows_misfits(man
     policy, _ = fit_policy(train, "linear")
     anchor, validation = split_reference(teacher, 0.5, seed=0)
     options = AutoOptions(candidates=("cv-residual", "kinematic", "kinematic+cv"))
-    taught = candidate_scores(policy, train, anchor, options, 0, True, validation)
-    rule = candidate_scores(policy, train, anchor, replace(options, kinematic_rule="gaussian"),
-                            0, True, validation)
+    assert options.kinematic_rule == "gaussian"  # measured, not taken: docs/detectors.md
+    taught = candidate_scores(policy, train, anchor, replace(options, kinematic_rule="teacher"),
+                              0, True, validation)
+    rule = candidate_scores(policy, train, anchor, options, 0, True, validation)
     scale = teacher_scale(teacher)
     assert scale > 1.0 and taught.kinematic_scale == pytest.approx(scale, rel=1e-12)
     assert rule.kinematic_scale == 1.0

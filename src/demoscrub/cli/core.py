@@ -164,8 +164,9 @@ def influence_options(f):
         help="--detector auto: the residual candidates' loss tolerance; teacher (default) "
         "widens the chi-square rule to the tail of the teacher's own held-out losses, so that "
         "rows fitted as well as the teacher's are kept; gaussian takes the chi-square rule "
-        "alone, and removes hard rows too where that helps the policy. --detector auto and "
-        "kinematic: the kinematic tolerance likewise, by the teacher's own misfits.",
+        "alone, and removes hard rows too where that helps the policy. --detector kinematic: "
+        "its tolerance likewise, by the teacher's own misfits (auto's kinematic candidates "
+        "keep the chi-square rule: docs/detectors.md).",
     )(f)
     f = click.option(
         "--rounds",

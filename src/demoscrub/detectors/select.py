@@ -29,10 +29,14 @@ nothing fitted to any benchmark:
    ``mocap`` sets this cut what clean sets lose from 15.5 % to 1.25 % and raised the precision
    of removal from 0.56 to 0.77; on generated ``sessions`` sets it recovered less of the PCR
    gap with errors present (0.39 against 0.56; benchmarks/README.md, session 10).
-   The kinematic tolerance is widened the same way by the tail of the teacher's own misfits,
-   every reference row's (:func:`~demoscrub.detectors.kinematic.teacher_scale`): on the small
-   sets the chi-square rule flagged 7-12 % of the clean rows where it intends 2.5 %, the
-   widened one 0.4-3.0 %.
+   The kinematic candidates keep the chi-square rule, although it flags 7-12 % of the small
+   sets' clean rows where it intends 2.5 % (widened by the teacher's own misfits,
+   :func:`~demoscrub.detectors.kinematic.teacher_scale`, 0.4-3.0 %): with the widened one
+   (``kinematic_rule="teacher"``) `auto`'s proposals were smaller, and on the small sets the
+   precision of removal at 8 % went 0.755 -> 0.876 on ``sessions`` but 0.568 -> 0.462 on
+   ``mocap`` (swaps and offsets no longer found), the PCR gap recovered over all sets 0.369 ->
+   0.296 and 0.709 -> 0.641; offered both, the held-out reference chose the chi-square
+   proposals (benchmarks/README.md, session 14).
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
@@ -159,9 +163,9 @@ class AutoOptions:
     ``outlier_rule`` of the residual candidates (:data:`OUTLIER_RULES`), the ``lag_rule`` of
     ``temporal``'s zero point (``teacher``: :func:`~demoscrub.detectors.temporal.teacher_shift`
     on the anchor part; ``gaussian``: the normal null alone, through session 12), the
-    ``kinematic_rule`` of the kinematic tolerance (``teacher``:
-    :func:`~demoscrub.detectors.kinematic.teacher_scale` on every reference row; ``gaussian``:
-    the chi-square rule alone, through session 13), and the most
+    ``kinematic_rule`` of the kinematic candidates' tolerance (``gaussian``, the chi-square
+    rule; ``teacher``: widened by :func:`~demoscrub.detectors.kinematic.teacher_scale` on every
+    reference row, measured and not taken: module docstring), and the most
     ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
     11), and the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
     end)."""
@@ -176,7 +180,7 @@ class AutoOptions:
     workers: int | None = None
     outlier_rule: str = "teacher"
     lag_rule: str = "teacher"
-    kinematic_rule: str = "teacher"
+    kinematic_rule: str = "gaussian"
     rounds: int = 3
     race_bound: float | None = RACE_BOUND
 
