@@ -56,7 +56,7 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
-              kinematic_rules=False) -> list[dict]:
+              kinematic_rules=False, without_sides=False) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -64,7 +64,8 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     ``alphas``: instead of once against rounds, `auto` (``most_rounds``) with its own alphas
     against these; ``lag_rules``: `auto` (``most_rounds``) with `temporal`'s normal null
     against its teacher-calibrated zero point; ``kinematic_rules``: `auto` (``most_rounds``) with
-    the kinematic chi-square rule against its tolerance widened to the teacher's tail."""
+    the kinematic chi-square rule against its tolerance widened to the teacher's tail;
+    ``without_sides``: `auto` (``most_rounds``) without the ``sides`` candidate against with."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -96,6 +97,11 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
         options = AutoOptions(rounds=most_rounds)
         variants = [("lag gaussian", replace(options, lag_rule="gaussian"), base),
                     ("lag teacher", replace(options, lag_rule="teacher"), base)]
+    if without_sides:
+        options = AutoOptions(rounds=most_rounds)
+        others = tuple(c for c in options.candidates if c != "sides")
+        variants = [("without sides", replace(options, candidates=others), base),
+                    ("with sides", options, base)]
     if kinematic_rules:
         options = AutoOptions(rounds=most_rounds)
         variants = [("kinematic gaussian", replace(options, kinematic_rule="gaussian"), base),
@@ -137,6 +143,8 @@ def main() -> None:
                         help="compare temporal's normal null with the teacher's zero point")
     parser.add_argument("--kinematic-rules", action="store_true",
                         help="compare the kinematic chi-square rule with the teacher's tail")
+    parser.add_argument("--sides", action="store_true",
+                        help="compare auto without the sides candidate with auto with it")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -154,7 +162,8 @@ def main() -> None:
                               small=not args.full, as_clean=args.as_clean,
                               stop=args.stop_early, alphas=args.alphas,
                               lag_rules=args.lag_rules,
-                              kinematic_rules=args.kinematic_rules)
+                              kinematic_rules=args.kinematic_rules,
+                              without_sides=args.sides)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

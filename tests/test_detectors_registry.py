@@ -21,12 +21,13 @@ def misled():
 
 #: Detectors of any layout that judge single rows (cv-episode judges whole episodes,
 #: tests/test_detectors_pooled; loo too when there are episodes, tests/test_detectors_loo;
-#: kinematic needs the Nao layout, tests/test_detectors_kinematic; temporal finds only a lag,
+#: kinematic and sides need the Nao layout, tests/test_detectors_kinematic and
+#: tests/test_detectors_sides; temporal finds only a lag,
 #: tests/test_detectors_temporal; jitter judges whole episodes, tests/test_detectors_jitter;
 #: views and cv-moment need several views of a moment,
 #: tests/test_views).
 GENERIC = [n for n in DETECTORS
-           if n not in ("cv-episode", "loo", "kinematic", "temporal", "jitter", "views",
+           if n not in ("cv-episode", "loo", "kinematic", "sides", "temporal", "jitter", "views",
                         "cv-moment")]
 
 

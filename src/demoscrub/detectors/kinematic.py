@@ -67,6 +67,15 @@ def applies(train: DemoSet) -> bool:
     return tuple(train.state_names) == STATE_NAMES and tuple(train.action_names) == ACTION_NAMES
 
 
+def require_layout(train: DemoSet, name: str) -> None:
+    """Refuse, in one line naming the layout needed, a set without the Nao imitation layout."""
+    if not applies(train):
+        raise DemoscrubError(
+            f"{train.source}: --detector {name} needs the Nao imitation layout (states "
+            f"{', '.join(STATE_NAMES[:2])}, ...; actions {', '.join(ACTION_NAMES[:2])}, ...)"
+        )
+
+
 def limb_directions(angles: np.ndarray) -> np.ndarray:
     """Unit upper-arm and forearm directions [N, 4, 3] (left upper, left fore, right upper,
     right fore) of the Nao poses ``angles`` [N, 8]."""
@@ -281,11 +290,7 @@ def kinematic(
     misfits under the ``teacher`` rule. The policy is not used; the score makes no random
     choice."""
     options = options or KinematicOptions()
-    if not applies(train):
-        raise DemoscrubError(
-            f"{train.source}: --detector kinematic needs the Nao imitation layout (states "
-            f"{', '.join(STATE_NAMES[:2])}, ...; actions {', '.join(ACTION_NAMES[:2])}, ...)"
-        )
+    require_layout(train, "kinematic")
     start = time.perf_counter()
     teacher = options.outlier_rule == "teacher"
     scale = teacher_scale(reference, iterations=options.iterations) if teacher else 1.0

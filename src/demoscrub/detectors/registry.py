@@ -11,6 +11,8 @@ and without the re-fit's outliers (:mod:`demoscrub.detectors.crossval`).
 row's own (:mod:`demoscrub.detectors.pooled`).
 ``kinematic``: for the Nao imitation layout, how far the recorded angles' forward kinematics,
 seen by the best-fitting camera, are from the key joints (:mod:`demoscrub.detectors.kinematic`).
+``sides``: for the Nao imitation layout, whether the row fits better with left and right
+exchanged, in the key joints or in the angles (:mod:`demoscrub.detectors.sides`).
 ``temporal``: operator lag, a frame's residual along the motion the policy predicts to another
 frame of its episode (:mod:`demoscrub.detectors.temporal`).
 ``jitter``: careless operators, an episode's residuals rough from one frame to the next where a
@@ -46,6 +48,7 @@ from demoscrub.detectors.pooled import cv_combined, cv_episode
 from demoscrub.detectors.refit import RefitOptions, refit_residual
 from demoscrub.detectors.residual import ResidualOptions, residual
 from demoscrub.detectors.select import AutoOptions, auto
+from demoscrub.detectors.sides import SidesOptions, sides
 from demoscrub.detectors.temporal import TemporalOptions, temporal
 from demoscrub.detectors.views import ViewsOptions, cv_moment, views
 from demoscrub.errors import DemoscrubError, check_choice
@@ -67,6 +70,7 @@ DETECTORS: dict[str, Detector] = {
         Detector("views", views, ViewsOptions, "a view's action against its moment's others"),
         Detector("cv-moment", cv_moment, CrossvalOptions, "row or moment beyond tolerance"),
         Detector("kinematic", kinematic, KinematicOptions, "key joints vs the angles' kinematics"),
+        Detector("sides", sides, SidesOptions, "left and right confused in state or action"),
         Detector("temporal", temporal, TemporalOptions, "a frame recording another's action"),
         Detector("jitter", jitter, JitterOptions, "an episode rough from frame to frame"),
         Detector("knn-shapley", knn_shapley, KnnShapleyOptions, "exact Shapley value, k-NN policy"),

@@ -10,7 +10,9 @@ nothing fitted to any benchmark:
    held-out ``cv-residual``, with episodes the pooled ``cv-episode`` and ``cv-combined``
    (:mod:`demoscrub.detectors.pooled`), and for the Nao imitation layout the policy-free
    ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
-   and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance;
+   and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance,
+   and ``sides``, rows that fit better with left and right exchanged
+   (:mod:`demoscrub.detectors.sides`);
    with episodes of several frames the lag detector ``temporal``
    (:mod:`demoscrub.detectors.temporal`, its zero point set by the teacher's frames of the
    anchor part) and ``temporal+cv`` likewise, and the careless
@@ -92,6 +94,7 @@ from demoscrub.detectors.residual import (
     residual_scores,
     tail_scale,
 )
+from demoscrub.detectors.sides import side_ratios, side_tolerance
 from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, teacher_shift, threshold
 from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.detectors.views import (
@@ -110,8 +113,8 @@ from demoscrub.progress import progress_bar
 
 DEFAULT_CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv", "temporal", "temporal+cv", "jitter", "jitter+cv", "views", "views+cv",
-    "cv-moment",
+    "kinematic+cv", "sides", "temporal", "temporal+cv", "jitter", "jitter+cv", "views",
+    "views+cv", "cv-moment",
 )
 #: Every candidate ``auto`` can weigh. The forest's two only when asked for: with ``cv-forest``
 #: among the defaults, `auto` removed 223 of 720 rows where 145 were misleading (precision 0.43,
@@ -251,11 +254,12 @@ class CandidateScores(dict):
     None when there are none, or ``views`` is not a candidate) with their ``agreement`` scores,
     and the ``rough`` rows, of episodes beyond ``jitter``'s tolerance (None without frames), the
     kinematic check's ``misfit_squared`` (None off the Nao layout) and the widening of its
-    tolerance, ``kinematic_scale``, and how far the teacher's frames raised ``temporal``'s zero
-    point, ``lag_shift``."""
+    tolerance, ``kinematic_scale``, ``sides``' z and tolerance (None without it), and how far
+    the teacher's frames raised ``temporal``'s zero point, ``lag_shift``."""
 
     tolerance_scale: float = 1.0
     kinematic_scale: float = 1.0
+    sides: tuple[np.ndarray, float] | None = None
     contradicted: np.ndarray | None = None
     agreement: np.ndarray | None = None
     rough: np.ndarray | None = None
@@ -307,6 +311,7 @@ def candidate_scores(
     tolerance_scale: float | None = None,
     misfit_squared: np.ndarray | None = None,
     kinematic_scale: float | None = None,
+    sides: tuple[np.ndarray, float] | None = None,
 ) -> CandidateScores:
     """Every candidate's scores, from one cross-validation against ``anchor``. With
     ``validation`` (reference demonstrations no fit sees), the loss tolerances of the residual
@@ -315,7 +320,8 @@ def candidate_scores(
     later round's: the teacher's tail does not depend on the training set); the kinematic
     check's squared misfits ``misfit_squared`` likewise (it needs no policy), and the widening
     of its tolerance to the tail of the teacher's own misfits (every reference row: anchor and
-    validation), ``kinematic_scale``."""
+    validation), ``kinematic_scale``, and ``sides``' z of the rows with its tolerance (from
+    every reference row)."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
     scale = 1.0 if not widen else (
@@ -344,6 +350,13 @@ def candidate_scores(
             kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
                                else 1.0)
         kinematic, tolerance = scores_of_misfit(misfit_squared, kinematic_scale)
+        if "sides" in options.candidates:
+            if sides is None:
+                teacher = [side_ratios(r.states, r.actions) for r in (anchor, validation)
+                           if r is not None and applies(r)]
+                sides = (side_ratios(train.states, train.actions, squared=misfit_squared),
+                         side_tolerance(np.concatenate(teacher) if teacher else np.zeros(0)))
+            scores["sides"] = sides[1] - sides[0]
         scores["kinematic"] = kinematic
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
@@ -381,6 +394,7 @@ def candidate_scores(
     chosen.tolerance_scale, chosen.rough = scale, rough
     chosen.misfit_squared, chosen.lag_shift = misfit_squared, shift
     chosen.kinematic_scale = 1.0 if kinematic_scale is None else kinematic_scale
+    chosen.sides = sides
     if contradicted is not None and contradicted.any() and "views" in options.candidates:
         chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
@@ -616,7 +630,8 @@ class Round:
     rows, validation ``losses``), the ``chosen`` key with its re-fitted ``model``, its
     detector ``name`` and ``alpha``, the ``settled`` rows every proposal removed and the
     ``rough`` ones, what a later round reuses: the ``tolerance_scale`` and the kinematic
-    ``misfit_squared`` with its ``kinematic_scale``, the proposals whose re-fits ``stopped``
+    ``misfit_squared`` with its ``kinematic_scale`` and ``sides``' z and tolerance, the
+    proposals whose re-fits ``stopped``
     early (:func:`refit_proposals`; their losses are those at the pause) and ``temporal``'s
     ``lag_shift``."""
 
@@ -636,14 +651,15 @@ class Round:
     stopped: set = frozenset()
     lag_shift: float = 0.0
     kinematic_scale: float = 1.0
+    sides: tuple[np.ndarray, float] | None = None
 
     def reused(self, kept: np.ndarray) -> dict:
         """What the next round, on the ``kept`` rows, takes over from this one."""
-        squared = self.misfit_squared
-        if squared is not None:
-            squared = squared[np.searchsorted(self.rows, kept)]
+        at = np.searchsorted(self.rows, kept)
+        squared = None if self.misfit_squared is None else self.misfit_squared[at]
+        sides = None if self.sides is None else (self.sides[0][at], self.sides[1])
         return {"tolerance_scale": self.tolerance_scale, "misfit_squared": squared,
-                "kinematic_scale": self.kinematic_scale}
+                "kinematic_scale": self.kinematic_scale, "sides": sides}
 
     @property
     def removed(self) -> np.ndarray:
@@ -700,7 +716,7 @@ def choice_round(
                               **(reused or {}))
     labels = demos.labels(options.group_by) if options.group_by else None
     scale, rough, squared = scores.tolerance_scale, scores.rough, scores.misfit_squared
-    lag_shift, kinematic_scale = scores.lag_shift, scores.kinematic_scale
+    lag_shift, kinematic_scale, sides = scores.lag_shift, scores.kinematic_scale, scores.sides
     settled = scores.contradicted if labels is None else None
     if settled is not None:  # the views prove these wrong: every proposal removes them
         scores = {name: contradicted_first(values, settled, scores.agreement)
@@ -722,7 +738,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     model = models[list(masks).index(chosen)]  # the next round's theta_hat
     return Round(rows, dict(scores), proposals, masks, losses, model, chosen, name, alpha,
-                 settled, rough, scale, squared, stopped, lag_shift, kinematic_scale)
+                 settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,

@@ -1,0 +1,110 @@
+"""Confused sides (the Nao imitation task): does a row fit better with left and right exchanged?
+
+Pose estimators confuse a performer's sides (OpenPose and MediaPipe both label a left wrist as the
+right one now and then), and demonstrators mirror a motion they face. Either way one hypothesis
+explains the row better than the row as recorded: with e(s, a) the kinematic misfit of key joints
+s and angles a (:func:`~demoscrub.detectors.kinematic.misfit`),
+
+    z_n = log e(s_n, a_n)^2 - log min(e(swap(s_n), a_n)^2, e(s_n, mirror(a_n))^2)
+
+where swap(s) gives every left key joint its right twin's place and mirror(a) the mirror image of
+the angles (the arms exchanged, rolls and yaw negated). A side-swapped state fits the recorded
+angles once the labels are exchanged back; a mirrored action fits the key joints once mirrored
+back. A correct row fits worse either way (z well below 0) unless its pose is symmetric, where
+both fit alike (z near 0) and the confusion changes nothing a policy could learn.
+
+The teacher's reference rows say how far above 0 the z of correct rows reaches (noise on nearly
+symmetric poses): tau_s is the 97.5 % quantile of their z, at least 0, and
+
+    score_n = tau_s - z_n
+
+It needs no policy; a key-joint error that is not a side confusion (a glitch, a snapped joint)
+fits no better either way and is left to ``kinematic``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.base import Scores, positive
+from demoscrub.detectors.kinematic import applies, misfit, require_layout
+from demoscrub.detectors.residual import OUTLIER_QUANTILE
+from demoscrub.policies.io import TrainedPolicy
+
+#: Each key joint's twin on the other side, in the order of the state's (x, y) pairs.
+OTHER_SIDE = (1, 0, 3, 2, 5, 4)
+#: Signs that turn one arm's angles (pitch, roll, yaw, elbow roll) into the other arm's mirror.
+MIRROR_SIGNS = np.array([1.0, -1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class SidesOptions:
+    """``iterations`` of Levenberg-Marquardt per demonstration and hypothesis."""
+
+    iterations: int = 40
+
+    def __post_init__(self) -> None:
+        positive("iterations", self.iterations)
+
+
+def swap_sides(states: np.ndarray) -> np.ndarray:
+    """Key joints [N, 12] with every left joint exchanged with its right twin."""
+    states = np.asarray(states)
+    return states.reshape(len(states), 6, 2)[:, list(OTHER_SIDE)].reshape(states.shape)
+
+
+def mirror_angles(angles: np.ndarray) -> np.ndarray:
+    """The mirror image [N, 8] of the arm angles: the arms exchanged, rolls and yaw negated."""
+    angles = np.asarray(angles)
+    return np.concatenate([angles[:, 4:] * MIRROR_SIGNS, angles[:, :4] * MIRROR_SIGNS], axis=1)
+
+
+def side_ratios(states: np.ndarray, angles: np.ndarray, iterations: int = 40,
+                squared: np.ndarray | None = None) -> np.ndarray:
+    """z_n (module docstring); ``squared``: the rows' e(s, a)^2 when already known."""
+    if squared is None:
+        squared = misfit(states, angles, iterations) ** 2
+    exchanged = np.minimum(misfit(swap_sides(states), angles, iterations),
+                           misfit(states, mirror_angles(angles), iterations)) ** 2
+    floor = np.finfo(float).tiny
+    return np.log(np.maximum(squared, floor)) - np.log(np.maximum(exchanged, floor))
+
+
+def side_tolerance(teacher_ratios: np.ndarray) -> float:
+    """tau_s: the 97.5 % quantile of the teacher's own z, at least 0 (0 without teacher rows)."""
+    if len(teacher_ratios) == 0:
+        return 0.0
+    return max(0.0, float(np.quantile(teacher_ratios, OUTLIER_QUANTILE)))
+
+
+def sides(
+    policy: TrainedPolicy,
+    train: DemoSet,
+    reference: DemoSet,
+    options: SidesOptions | None = None,
+    *,
+    seed: int = 0,
+    quiet: bool = True,
+) -> Scores:
+    """tau_s - z_n (module docstring), tau_s from the reference rows. The policy is not used;
+    the score makes no random choice."""
+    options = options or SidesOptions()
+    require_layout(train, "sides")
+    start = time.perf_counter()
+    ratios = side_ratios(train.states, train.actions, options.iterations)
+    teacher = (side_ratios(reference.states, reference.actions, options.iterations)
+               if applies(reference) else np.zeros(0))
+    tolerance = side_tolerance(teacher)
+    scores = tolerance - ratios
+    diagnostics = {
+        "tolerance": tolerance,
+        "n_negative": int((scores < 0).sum()),
+        "n_train": len(train),
+        "n_teacher": len(teacher),
+        "seconds": {"total": time.perf_counter() - start},
+    }
+    return Scores(scores, diagnostics)
