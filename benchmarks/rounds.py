@@ -56,7 +56,7 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
-              kinematic_rules=False, without_sides=False) -> list[dict]:
+              kinematic_rules=False, without_sides=False, sides_only=False) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -65,7 +65,8 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     against these; ``lag_rules``: `auto` (``most_rounds``) with `temporal`'s normal null
     against its teacher-calibrated zero point; ``kinematic_rules``: `auto` (``most_rounds``) with
     the kinematic chi-square rule against its tolerance widened to the teacher's tail;
-    ``without_sides``: `auto` (``most_rounds``) without the ``sides`` candidate against with."""
+    ``without_sides``: `auto` (``most_rounds``) without the ``sides`` candidate against with
+    (``sides_only``: with alone)."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -101,7 +102,7 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
         options = AutoOptions(rounds=most_rounds)
         others = tuple(c for c in options.candidates if c != "sides")
         variants = [("without sides", replace(options, candidates=others), base),
-                    ("with sides", options, base)]
+                    ("with sides", options, base)][-1 if sides_only else 0:]
     if kinematic_rules:
         options = AutoOptions(rounds=most_rounds)
         variants = [("kinematic gaussian", replace(options, kinematic_rule="gaussian"), base),
@@ -145,6 +146,8 @@ def main() -> None:
                         help="compare the kinematic chi-square rule with the teacher's tail")
     parser.add_argument("--sides", action="store_true",
                         help="compare auto without the sides candidate with auto with it")
+    parser.add_argument("--sides-only", action="store_true",
+                        help="with --sides: only auto with the sides candidate")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -163,7 +166,7 @@ def main() -> None:
                               stop=args.stop_early, alphas=args.alphas,
                               lag_rules=args.lag_rules,
                               kinematic_rules=args.kinematic_rules,
-                              without_sides=args.sides)
+                              without_sides=args.sides, sides_only=args.sides_only)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

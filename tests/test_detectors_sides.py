@@ -80,6 +80,9 @@ def test_the_detector_ranks_the_confused_rows_first(poses):
     scores = sides(None, nao_set(states, actions), teacher).score
     assert set(np.argsort(scores)[:12]) == set(far[:12])
     assert (scores[far[:12]] < 0).all()
+    # No row scores above the tolerance: fitting worse with the sides exchanged proves nothing.
+    tolerance = sides(None, nao_set(states, actions), teacher).diagnostics["tolerance"]
+    assert scores.max() <= tolerance and np.isclose(scores, tolerance).mean() > 0.5
 
 
 def test_another_layout_is_refused_naming_the_one_needed():
@@ -100,8 +103,12 @@ def test_autos_sides_candidate_is_the_detector_on_the_whole_reference(poses):
                         poses[100:].copy())
     policy, _ = fit_policy(train, "linear")
     anchor, validation = split_reference(reference, 0.5, seed=0)
-    options = AutoOptions(candidates=("cv-residual", "sides"))
+    options = AutoOptions(candidates=("cv-residual", "sides", "sides+cv"))
     scores = candidate_scores(policy, train, anchor, options, 0, True, validation)
-    np.testing.assert_allclose(scores["sides"], sides(None, train, reference).score, rtol=1e-12,
-                               atol=1e-12)
-    assert "sides" in AutoOptions().candidates
+    alone = sides(None, train, reference)
+    np.testing.assert_allclose(scores["sides"], alone.score, rtol=1e-12, atol=1e-12)
+    # Either beyond its tolerance flags the row.
+    flagged = scores["sides+cv"] < 0
+    np.testing.assert_array_equal(flagged, (alone.score < 0) | (scores["cv-residual"] < 0))
+    assert flagged[:5][asymmetric(poses[:5])].all()
+    assert {"sides", "sides+cv"} <= set(AutoOptions().candidates)

@@ -12,7 +12,7 @@ nothing fitted to any benchmark:
    ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
    and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance,
    and ``sides``, rows that fit better with left and right exchanged
-   (:mod:`demoscrub.detectors.sides`);
+   (:mod:`demoscrub.detectors.sides`), and ``sides+cv`` likewise;
    with episodes of several frames the lag detector ``temporal``
    (:mod:`demoscrub.detectors.temporal`, its zero point set by the teacher's frames of the
    anchor part) and ``temporal+cv`` likewise, and the careless
@@ -94,7 +94,7 @@ from demoscrub.detectors.residual import (
     residual_scores,
     tail_scale,
 )
-from demoscrub.detectors.sides import side_ratios, side_tolerance
+from demoscrub.detectors.sides import side_ratios, side_scores, side_tolerance
 from demoscrub.detectors.temporal import MAX_SHIFT, frame_lags, teacher_shift, threshold
 from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.detectors.views import (
@@ -113,8 +113,8 @@ from demoscrub.progress import progress_bar
 
 DEFAULT_CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv", "sides", "temporal", "temporal+cv", "jitter", "jitter+cv", "views",
-    "views+cv", "cv-moment",
+    "kinematic+cv", "sides", "sides+cv", "temporal", "temporal+cv", "jitter", "jitter+cv",
+    "views", "views+cv", "cv-moment",
 )
 #: Every candidate ``auto`` can weigh. The forest's two only when asked for: with ``cv-forest``
 #: among the defaults, `auto` removed 223 of 720 rows where 145 were misleading (precision 0.43,
@@ -126,8 +126,8 @@ DEFAULT_CANDIDATES = (
 CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
 #: The candidates whose zero point is a residual loss tolerance, which the teacher's tail widens.
 WIDENED = (
-    "residual", "refit-residual", "cv-residual", "cv-combined", "kinematic+cv", "temporal+cv",
-    "jitter+cv", "views+cv", "cv-moment", "cv-forest+cv",
+    "residual", "refit-residual", "cv-residual", "cv-combined", "kinematic+cv", "sides+cv",
+    "temporal+cv", "jitter+cv", "views+cv", "cv-moment", "cv-forest+cv",
 )
 #: How ``auto`` sets the residual candidates' loss tolerance: ``teacher`` widens the chi-square
 #: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
@@ -350,13 +350,15 @@ def candidate_scores(
             kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
                                else 1.0)
         kinematic, tolerance = scores_of_misfit(misfit_squared, kinematic_scale)
-        if "sides" in options.candidates:
+        if {"sides", "sides+cv"} & set(options.candidates):
             if sides is None:
                 teacher = [side_ratios(r.states, r.actions) for r in (anchor, validation)
                            if r is not None and applies(r)]
                 sides = (side_ratios(train.states, train.actions, squared=misfit_squared),
                          side_tolerance(np.concatenate(teacher) if teacher else np.zeros(0)))
-            scores["sides"] = sides[1] - sides[0]
+            scores["sides"] = side_scores(*sides)
+            scores["sides+cv"] = np.minimum(
+                scores["sides"] / max(sides[1], np.finfo(float).tiny), row / row_tolerance)
         scores["kinematic"] = kinematic
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.

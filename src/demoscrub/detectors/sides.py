@@ -16,7 +16,12 @@ both fit alike (z near 0) and the confusion changes nothing a policy could learn
 The teacher's reference rows say how far above 0 the z of correct rows reaches (noise on nearly
 symmetric poses): tau_s is the 97.5 % quantile of their z, at least 0, and
 
-    score_n = tau_s - z_n
+    score_n = tau_s - max(z_n, 0)
+
+A row that fits worse with its sides exchanged is no more correct for it, so, as every tolerance
+score is at most its tolerance, the score is at most tau_s: unbounded positive scores would
+outweigh the negative ones in Algorithm 1's r (on the small ``sessions`` mirror set at 8 %, 17 of
+97 rows beyond tau_s removed at alpha 0.05, none at 0.10).
 
 It needs no policy; a key-joint error that is not a side confusion (a glitch, a snapped joint)
 fits no better either way and is left to ``kinematic``.
@@ -81,6 +86,11 @@ def side_tolerance(teacher_ratios: np.ndarray) -> float:
     return max(0.0, float(np.quantile(teacher_ratios, OUTLIER_QUANTILE)))
 
 
+def side_scores(ratios: np.ndarray, tolerance: float) -> np.ndarray:
+    """tau_s - max(z_n, 0) for the rows' z ``ratios``."""
+    return tolerance - np.maximum(ratios, 0.0)
+
+
 def sides(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -90,8 +100,8 @@ def sides(
     seed: int = 0,
     quiet: bool = True,
 ) -> Scores:
-    """tau_s - z_n (module docstring), tau_s from the reference rows. The policy is not used;
-    the score makes no random choice."""
+    """tau_s - max(z_n, 0) (module docstring), tau_s from the reference rows. The policy is not
+    used; the score makes no random choice."""
     options = options or SidesOptions()
     require_layout(train, "sides")
     start = time.perf_counter()
@@ -99,7 +109,7 @@ def sides(
     teacher = (side_ratios(reference.states, reference.actions, options.iterations)
                if applies(reference) else np.zeros(0))
     tolerance = side_tolerance(teacher)
-    scores = tolerance - ratios
+    scores = side_scores(ratios, tolerance)
     diagnostics = {
         "tolerance": tolerance,
         "n_negative": int((scores < 0).sum()),
