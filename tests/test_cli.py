@@ -317,6 +317,37 @@ def test_kinematic_widens_its_tolerance_by_the_teachers_misfits_unless_gaussian(
     assert negative["teacher"] < negative["gaussian"]
 
 
+def test_sides_removes_the_swapped_rows_and_refuses_another_layout_in_one_line(tmp_path):
+    from test_detectors_kinematic import exact_keypoints
+    from test_detectors_sides import asymmetric, nao_set
+
+    from demoscrub.detectors.sides import swap_sides
+    from demoscrub.experiments.behaviours import sample_behaviours, sample_poses
+
+    rng = np.random.default_rng(21)
+    poses = sample_poses(sample_behaviours(300, rng), rng)
+    far = np.flatnonzero(asymmetric(poses[:200]))[:8]
+    states = exact_keypoints(poses[:200], seed=1) + rng.normal(0, 1.0, (200, 12))
+    states[far] = swap_sides(states[far])
+    write_demoset(nao_set(states, poses[:200].copy()), tmp_path / "train.csv")
+    write_demoset(nao_set(exact_keypoints(poses[200:], seed=2) + rng.normal(0, 1.0, (100, 12)),
+                          poses[200:].copy()), tmp_path / "ref.csv")
+    out, log = tmp_path / "kept.csv", tmp_path / "removed.csv"
+    done = run("clean", tmp_path / "train.csv", tmp_path / "ref.csv", "--policy", "linear",
+               "--detector", "sides", "--alpha", "0.0", "--out", out, "--removed", log)
+    assert done.exit_code == 0, done.output
+    assert set(far) <= set(pd.read_csv(log)["row"])
+    train, ref, _ = make_sets(n_train=40, n_ref=20, bad_frac=0.1, seed=0)
+    write_demoset(train, tmp_path / "other.csv")
+    write_demoset(ref, tmp_path / "other_ref.csv")
+    refused = tmp_path / "refused.csv"
+    done = run("clean", tmp_path / "other.csv", tmp_path / "other_ref.csv", "--policy", "linear",
+               "--detector", "sides", "--out", refused)
+    assert done.exit_code != 0 and not refused.exists()
+    assert "needs the Nao imitation layout" in done.output
+    assert len(done.output.strip().splitlines()) == 1
+
+
 def test_the_outlier_rules_offered_are_the_ones_auto_knows():
     from demoscrub.detectors.select import OUTLIER_RULES
 
