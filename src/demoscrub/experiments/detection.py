@@ -35,13 +35,13 @@ from demoscrub.progress import progress_bar
 
 ALPHA = 0.10
 #: Every detector but the pooled ones alone (they judge whole episodes; cv-combined holds them),
-#: ``temporal`` and ``jitter`` (they look for lags and careless operators only: the error-kind
-#: study judges them) and ``loo`` (a re-fit per episode; docs/policies.md measures it); nor
+#: ``temporal``, ``jitter`` and ``sides`` (they look for lags, careless operators and confused
+#: sides only: the error-kind study judges them) and ``loo`` (a re-fit per episode; docs/policies.md measures it); nor
 #: ``views`` and ``cv-moment``, which need several camera views of a moment (the benchmark's
 #: ``--views``).
 STUDY_DETECTORS = tuple(
     name for name in DETECTORS
-    if name not in ("cv-episode", "temporal", "jitter", "loo", "views", "cv-moment")
+    if name not in ("cv-episode", "temporal", "jitter", "sides", "loo", "views", "cv-moment")
 )
 #: Gradient tolerance of the leave-one-out retrainings: one demonstration of thousands changes
 #: the reference loss by 1e-6 to 1e-4, so the minimum must be found far more precisely.
