@@ -36,9 +36,9 @@ from demoscrub.progress import progress_bar
 ALPHA = 0.10
 #: Every detector but the pooled ones alone (they judge whole episodes; cv-combined holds them),
 #: ``temporal``, ``jitter`` and ``sides`` (they look for lags, careless operators and confused
-#: sides only: the error-kind study judges them) and ``loo`` (a re-fit per episode; docs/policies.md measures it); nor
-#: ``views`` and ``cv-moment``, which need several camera views of a moment (the benchmark's
-#: ``--views``).
+#: sides only: the error-kind study judges them) and ``loo`` (a re-fit per episode;
+#: docs/policies.md measures it); nor ``views`` and ``cv-moment``, which need several camera
+#: views of a moment (the benchmark's ``--views``).
 STUDY_DETECTORS = tuple(
     name for name in DETECTORS
     if name not in ("cv-episode", "temporal", "jitter", "sides", "loo", "views", "cv-moment")
