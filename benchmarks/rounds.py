@@ -65,8 +65,8 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     against these; ``lag_rules``: `auto` (``most_rounds``) with `temporal`'s normal null
     against its teacher-calibrated zero point; ``kinematic_rules``: `auto` (``most_rounds``) with
     the kinematic chi-square rule against its tolerance widened to the teacher's tail;
-    ``without_sides``: `auto` (``most_rounds``) without the ``sides`` candidate against with
-    (``sides_only``: with alone)."""
+    ``without_sides``: `auto` (``most_rounds``) with its default candidates against them and
+    ``sides``, ``sides+cv`` (``sides_only``: the latter alone)."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -100,9 +100,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
                     ("lag teacher", replace(options, lag_rule="teacher"), base)]
     if without_sides:
         options = AutoOptions(rounds=most_rounds)
-        others = tuple(c for c in options.candidates if c != "sides")
-        variants = [("without sides", replace(options, candidates=others), base),
-                    ("with sides", options, base)][-1 if sides_only else 0:]
+        asked = replace(options, candidates=(*options.candidates, "sides", "sides+cv"))
+        variants = [("without sides", options, base),
+                    ("with sides", asked, base)][-1 if sides_only else 0:]
     if kinematic_rules:
         options = AutoOptions(rounds=most_rounds)
         variants = [("kinematic gaussian", replace(options, kinematic_rule="gaussian"), base),
@@ -145,7 +145,7 @@ def main() -> None:
     parser.add_argument("--kinematic-rules", action="store_true",
                         help="compare the kinematic chi-square rule with the teacher's tail")
     parser.add_argument("--sides", action="store_true",
-                        help="compare auto without the sides candidate with auto with it")
+                        help="compare auto's candidates with them and sides, sides+cv")
     parser.add_argument("--sides-only", action="store_true",
                         help="with --sides: only auto with the sides candidate")
     parser.add_argument("--csv", help="write every row here")

@@ -111,4 +111,4 @@ def test_autos_sides_candidate_is_the_detector_on_the_whole_reference(poses):
     flagged = scores["sides+cv"] < 0
     np.testing.assert_array_equal(flagged, (alone.score < 0) | (scores["cv-residual"] < 0))
     assert flagged[:5][asymmetric(poses[:5])].all()
-    assert {"sides", "sides+cv"} <= set(AutoOptions().candidates)
+    assert not {"sides", "sides+cv"} & set(AutoOptions().candidates)  # asked for
