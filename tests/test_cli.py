@@ -321,8 +321,8 @@ def test_sides_removes_the_swapped_rows_and_refuses_another_layout_in_one_line(t
     from test_detectors_kinematic import exact_keypoints
     from test_detectors_sides import asymmetric, nao_set
 
-    from demoscrub.detectors.sides import swap_sides
     from demoscrub.experiments.behaviours import sample_behaviours, sample_poses
+    from demoscrub.nao.keypoints import swap_sides
 
     rng = np.random.default_rng(21)
     poses = sample_poses(sample_behaviours(300, rng), rng)

@@ -8,16 +8,11 @@ import pytest
 from test_detectors_kinematic import exact_keypoints
 
 from demoscrub.data.demoset import DemoSet
-from demoscrub.detectors.sides import (
-    mirror_angles,
-    side_ratios,
-    side_tolerance,
-    sides,
-    swap_sides,
-)
+from demoscrub.detectors.sides import side_ratios, side_tolerance, sides
 from demoscrub.errors import DemoscrubError
-from demoscrub.experiments.behaviours import mirror_pose, sample_behaviours, sample_poses
-from demoscrub.experiments.performer import swap_sides as benchmark_swap
+from demoscrub.experiments.behaviours import sample_behaviours, sample_poses
+from demoscrub.nao.keypoints import swap_sides
+from demoscrub.nao.kinematics import mirror_angles
 from demoscrub.policies.nao_imitation import ACTION_NAMES, STATE_NAMES
 
 
@@ -36,12 +31,15 @@ def asymmetric(poses: np.ndarray) -> np.ndarray:
     return np.linalg.norm(mirror_angles(poses) - poses, axis=1) > 0.8
 
 
-def test_exchanging_sides_twice_changes_nothing_and_matches_the_benchmarks_errors(poses):
+def test_exchanging_sides_twice_changes_nothing_and_pairs_each_joint_with_its_twin(poses):
     states = exact_keypoints(poses)
     np.testing.assert_array_equal(swap_sides(swap_sides(states)), states)
     np.testing.assert_array_equal(mirror_angles(mirror_angles(poses)), poses)
-    np.testing.assert_array_equal(swap_sides(states), benchmark_swap(states))
-    np.testing.assert_allclose(mirror_angles(poses), mirror_pose(poses), rtol=0, atol=0)
+    twins = states.reshape(-1, 6, 2)[:, [1, 0, 3, 2, 5, 4]].reshape(states.shape)
+    np.testing.assert_array_equal(swap_sides(states), twins)
+    signs = np.array([1.0, -1.0, -1.0, -1.0])
+    np.testing.assert_array_equal(mirror_angles(poses), np.concatenate(
+        [poses[:, 4:] * signs, poses[:, :4] * signs], axis=1))
 
 
 def test_swapped_key_joints_and_mirrored_angles_fit_once_exchanged_back(poses):

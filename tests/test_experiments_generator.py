@@ -23,7 +23,6 @@ from demoscrub.experiments.behaviours import (
     behaviour_means,
     behaviour_spreads,
     mirror_arm,
-    mirror_pose,
     sample_behaviours,
     sample_poses,
 )
@@ -64,9 +63,9 @@ from demoscrub.experiments.performer import (
     project,
     sample_bodies,
     sample_cameras,
-    swap_sides,
 )
-from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics
+from demoscrub.nao.keypoints import swap_sides
+from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics, mirror_angles
 from demoscrub.nao.limits import HARDWARE_LIMITS
 
 ROW = {name: i for i, name in enumerate(KEYPOINT_NAMES)}
@@ -134,11 +133,11 @@ def test_one_arm_behaviours_come_in_mirror_image_pairs():
 
 def test_the_mirror_pose_exchanges_the_arms_and_undoes_itself():
     left, right = MEANS["hand raised (left)"], MEANS["hand raised (right)"]
-    np.testing.assert_allclose(mirror_pose(left), right)
-    np.testing.assert_allclose(mirror_pose(mirror_pose(right)), right)
+    np.testing.assert_allclose(mirror_angles(left), right)
+    np.testing.assert_allclose(mirror_angles(mirror_angles(right)), right)
     pitch = [0, 4]
-    np.testing.assert_array_equal(mirror_pose(left)[pitch], left[[4, 0]])
-    assert in_limits(mirror_pose(sample_poses(sample_behaviours(500, np.random.default_rng(0)),
+    np.testing.assert_array_equal(mirror_angles(left)[pitch], left[[4, 0]])
+    assert in_limits(mirror_angles(sample_poses(sample_behaviours(500, np.random.default_rng(0)),
                                               np.random.default_rng(1))))
 
 
@@ -547,7 +546,7 @@ def test_mirror_records_the_mirror_image_of_the_clean_action(regime):
     bench = generated(regime, ("mirror",))
     misleading, _ = corrupted_rows(bench, 0.32)
     np.testing.assert_array_equal(bench.corrupted[0.32].actions[misleading],
-                                  mirror_pose(bench.clean.actions[misleading]))
+                                  mirror_angles(bench.clean.actions[misleading]))
 
 
 def test_lag_records_the_clean_action_of_a_later_frame_of_the_same_episode():

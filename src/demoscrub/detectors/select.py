@@ -349,17 +349,16 @@ def candidate_scores(
     if applies(train):
         if misfit_squared is None:
             misfit_squared = misfit(train.states, train.actions) ** 2
+        teacher = [r for r in (anchor, validation) if r is not None]  # every reference row
         if kinematic_scale is None:
-            teacher = (anchor,) if validation is None else (anchor, validation)
             kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
                                else 1.0)
         kinematic, tolerance = scores_of_misfit(misfit_squared, kinematic_scale)
         if {"sides", "sides+cv"} & set(options.candidates):
             if sides is None:
-                teacher = [side_ratios(r.states, r.actions) for r in (anchor, validation)
-                           if r is not None and applies(r)]
+                ratios = [side_ratios(r.states, r.actions) for r in teacher if applies(r)]
                 sides = (side_ratios(train.states, train.actions, squared=misfit_squared),
-                         side_tolerance(np.concatenate(teacher) if teacher else np.zeros(0)))
+                         side_tolerance(np.concatenate(ratios) if ratios else np.zeros(0)))
             scores["sides"] = side_scores(*sides)
             scores["sides+cv"] = np.minimum(
                 scores["sides"] / max(sides[1], np.finfo(float).tiny), row / row_tolerance)

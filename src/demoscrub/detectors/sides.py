@@ -38,12 +38,9 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.base import Scores, positive
 from demoscrub.detectors.kinematic import applies, misfit, require_layout
 from demoscrub.detectors.residual import OUTLIER_QUANTILE
+from demoscrub.nao.keypoints import swap_sides
+from demoscrub.nao.kinematics import mirror_angles
 from demoscrub.policies.io import TrainedPolicy
-
-#: Each key joint's twin on the other side, in the order of the state's (x, y) pairs.
-OTHER_SIDE = (1, 0, 3, 2, 5, 4)
-#: Signs that turn one arm's angles (pitch, roll, yaw, elbow roll) into the other arm's mirror.
-MIRROR_SIGNS = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -54,18 +51,6 @@ class SidesOptions:
 
     def __post_init__(self) -> None:
         positive("iterations", self.iterations)
-
-
-def swap_sides(states: np.ndarray) -> np.ndarray:
-    """Key joints [N, 12] with every left joint exchanged with its right twin."""
-    states = np.asarray(states)
-    return states.reshape(len(states), 6, 2)[:, list(OTHER_SIDE)].reshape(states.shape)
-
-
-def mirror_angles(angles: np.ndarray) -> np.ndarray:
-    """The mirror image [N, 8] of the arm angles: the arms exchanged, rolls and yaw negated."""
-    angles = np.asarray(angles)
-    return np.concatenate([angles[:, 4:] * MIRROR_SIGNS, angles[:, :4] * MIRROR_SIGNS], axis=1)
 
 
 def side_ratios(states: np.ndarray, angles: np.ndarray, iterations: int = 40,

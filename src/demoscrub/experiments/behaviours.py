@@ -22,10 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from demoscrub.nao.kinematics import MIRROR_SIGNS as MIRROR
 from demoscrub.nao.limits import HARDWARE_LIMITS, clip_to
-
-#: Sign changes that turn left-arm angles into the mirror-image right-arm angles.
-MIRROR = np.array([1.0, -1.0, -1.0, -1.0])
 
 #: Per-joint sway (rad) of a performer holding a static pose across the frames of a recording.
 SWAY = (0.04, 0.03, 0.05, 0.05)
@@ -109,13 +107,6 @@ BEHAVIOUR_NAMES: tuple[str, ...] = tuple(b.name for b in BEHAVIOURS)
 def mirror_arm(left_angles: np.ndarray) -> np.ndarray:
     """Right-arm angles ``[..., 4]`` whose pose mirrors the left-arm angles (and vice versa)."""
     return np.asarray(left_angles) * MIRROR
-
-
-def mirror_pose(angles: np.ndarray) -> np.ndarray:
-    """8-angle poses ``[..., 8]`` of the mirror image of ``angles``: the arms exchanged, each
-    mirrored by :func:`mirror_arm` (pitch kept, rolls and yaw negated)."""
-    angles = np.asarray(angles)
-    return np.concatenate([mirror_arm(angles[..., 4:]), mirror_arm(angles[..., :4])], axis=-1)
 
 
 def _table(field: str, behaviours: tuple[Behaviour, ...]) -> np.ndarray:

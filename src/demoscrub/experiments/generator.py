@@ -63,7 +63,6 @@ from demoscrub.experiments.behaviours import (
     BEHAVIOUR_NAMES,
     behaviour_motions,
     behaviour_spreads,
-    mirror_pose,
     sample_behaviours,
     sample_poses,
 )
@@ -76,9 +75,10 @@ from demoscrub.experiments.performer import (
     sample_bodies,
     sample_cameras,
     snap_keypoints,
-    swap_sides,
 )
 from demoscrub.experiments.views import Views, check_views, film_views, shown
+from demoscrub.nao.keypoints import swap_sides
+from demoscrub.nao.kinematics import mirror_angles
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
 
 ACTION_NAMES: tuple[str, ...] = tuple(f"action.{name}" for name in JOINT_NAMES)
@@ -500,7 +500,7 @@ def _mirror_units(rows: np.ndarray, train: Recording, clean: np.ndarray,
                   rng: Rng) -> list[np.ndarray]:
     # Mirroring a symmetric pose changes little: the runs it moves far from the truth come first.
     units = _run_units(rows, train, clean, rng)
-    far_row = (np.linalg.norm(mirror_pose(clean) - train.true_angles, axis=1)
+    far_row = (np.linalg.norm(mirror_angles(clean) - train.true_angles, axis=1)
                >= MIN_MISLEADING_DISTANCE)
     far = [bool(far_row[u].all()) for u in units]
     return ([u for u, f in zip(units, far, strict=True) if f]
@@ -567,7 +567,7 @@ def _record_wrong_behaviour(rows: np.ndarray, unit: np.ndarray, train: Recording
 
 def _record_mirror(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,
                    rng: Rng) -> Recorded:
-    return mirror_pose(clean[rows]), train.states[rows]
+    return mirror_angles(clean[rows]), train.states[rows]
 
 
 def _record_lag(rows: np.ndarray, unit: np.ndarray, train: Recording, clean: np.ndarray,

@@ -15,19 +15,15 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from demoscrub.nao.keypoints import ARM_JOINTS, OTHER_SIDE
 from demoscrub.nao.kinematics import KEYPOINT_NAMES, forward_kinematics
 
 IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480
 
-#: State keypoints in the column order of the state (x then y of each).
-STATE_KEYPOINTS: tuple[str, ...] = (
-    "LShoulder", "RShoulder", "LElbow", "RElbow", "LWrist", "RWrist"
-)
+#: State keypoints in the column order of the state (x then y of each); OTHER_SIDE and
+#: swap_sides (demoscrub.nao.keypoints) index them.
+STATE_KEYPOINTS: tuple[str, ...] = ARM_JOINTS
 STATE_NAMES: tuple[str, ...] = tuple(f"state.{k}_{axis}" for k in STATE_KEYPOINTS for axis in "xy")
-#: Index in STATE_KEYPOINTS of each keypoint's twin on the other side (LShoulder -> RShoulder).
-OTHER_SIDE: tuple[int, ...] = tuple(
-    STATE_KEYPOINTS.index({"L": "R", "R": "L"}[k[0]] + k[1:]) for k in STATE_KEYPOINTS
-)
 #: Keypoints a pose detector may snap onto the other arm's twin: the elbows and wrists.
 SNAP_KEYPOINTS: tuple[int, ...] = tuple(
     STATE_KEYPOINTS.index(k) for k in ("LElbow", "RElbow", "LWrist", "RWrist")
@@ -172,13 +168,6 @@ def observe(angles: np.ndarray, body: Body, camera: Camera, rng: np.random.Gener
     performer showing ``angles`` ``[n, 8]`` to its camera."""
     pixels = project(arm_keypoints(angles, body)[:, _STATE_ROWS], camera)
     return keypoint_noise(pixels, rng).reshape(len(angles), -1)
-
-
-def swap_sides(states: np.ndarray) -> np.ndarray:
-    """States ``[n, 12]`` with every left keypoint exchanged with its right twin: a pose
-    detector that confused the performer's sides."""
-    states = np.asarray(states)
-    return states.reshape(len(states), -1, 2)[:, list(OTHER_SIDE)].reshape(states.shape)
 
 
 def snap_keypoints(

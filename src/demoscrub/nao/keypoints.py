@@ -21,6 +21,17 @@ TORSO_JOINTS: tuple[str, ...] = ("Neck", "LHip", "RHip")
 
 #: State columns: pixel x and y of each arm joint, ``state.LShoulder_x`` first.
 STATE_NAMES: tuple[str, ...] = tuple(f"state.{j}_{axis}" for j in ARM_JOINTS for axis in "xy")
+#: Index in ARM_JOINTS of each joint's twin on the other side (LShoulder -> RShoulder).
+OTHER_SIDE: tuple[int, ...] = tuple(
+    ARM_JOINTS.index({"L": "R", "R": "L"}[j[0]] + j[1:]) for j in ARM_JOINTS
+)
+
+
+def swap_sides(states: np.ndarray) -> np.ndarray:
+    """States ``[n, 12]`` with every left joint exchanged with its right twin: what a pose
+    estimator that confused the performer's sides reports."""
+    states = np.asarray(states)
+    return states.reshape(len(states), -1, 2)[:, list(OTHER_SIDE)].reshape(states.shape)
 
 
 class MissingJointsError(DemoscrubError):

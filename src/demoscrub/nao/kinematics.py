@@ -54,6 +54,19 @@ class ArmGeometry:
 NAO_ARMS = ArmGeometry()
 
 
+#: Sign changes that turn one arm's angles (pitch, roll, yaw, elbow roll) into the other arm's
+#: mirror image.
+MIRROR_SIGNS = np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def mirror_angles(angles: np.ndarray) -> np.ndarray:
+    """8-angle poses ``[..., 8]`` of the mirror image of ``angles``: the arms exchanged, each
+    mirrored (pitch kept, rolls and yaw negated)."""
+    angles = np.asarray(angles)
+    return np.concatenate([angles[..., 4:] * MIRROR_SIGNS, angles[..., :4] * MIRROR_SIGNS],
+                          axis=-1)
+
+
 def rotation_x(angle: np.ndarray) -> np.ndarray:
     """Rotation matrices ``[..., 3, 3]`` about x by ``angle`` ``[...]``."""
     c, s, one, zero = np.cos(angle), np.sin(angle), np.ones_like(angle), np.zeros_like(angle)
