@@ -56,7 +56,8 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
-              kinematic_rules=False, without_sides=False, sides_only=False) -> list[dict]:
+              kinematic_rules=False, without_sides=False, sides_only=False,
+              criteria=False) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -66,7 +67,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     against its teacher-calibrated zero point; ``kinematic_rules``: `auto` (``most_rounds``) with
     the kinematic chi-square rule against its tolerance widened to the teacher's tail;
     ``without_sides``: `auto` (``most_rounds``) with its default candidates against them and
-    ``sides``, ``sides+cv`` (``sides_only``: the latter alone)."""
+    ``sides``, ``sides+cv`` (``sides_only``: the latter alone); ``criteria``: `auto`
+    (``most_rounds``) judging the re-fits by the squared validation criterion against the log
+    one, and the log one with ``sides``, ``sides+cv`` among the candidates."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -107,6 +110,12 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
         options = AutoOptions(rounds=most_rounds)
         variants = [("kinematic gaussian", replace(options, kinematic_rule="gaussian"), base),
                     ("kinematic teacher", replace(options, kinematic_rule="teacher"), base)]
+    if criteria:
+        options = AutoOptions(rounds=most_rounds)
+        sides = replace(options, criterion="log",
+                        candidates=(*options.candidates, "sides", "sides+cv"))
+        variants = [*((f"criterion {c}", replace(options, criterion=c), base)
+                      for c in ("squared", "log")), ("criterion log, sides", sides, base)]
     rows = []
     for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
@@ -148,6 +157,9 @@ def main() -> None:
                         help="compare auto's candidates with them and sides, sides+cv")
     parser.add_argument("--sides-only", action="store_true",
                         help="with --sides: only auto with the sides candidate")
+    parser.add_argument("--criteria", action="store_true",
+                        help="compare the squared validation criterion with the log one (and "
+                        "it with sides, sides+cv)")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -166,7 +178,8 @@ def main() -> None:
                               stop=args.stop_early, alphas=args.alphas,
                               lag_rules=args.lag_rules,
                               kinematic_rules=args.kinematic_rules,
-                              without_sides=args.sides, sides_only=args.sides_only)
+                              without_sides=args.sides, sides_only=args.sides_only,
+                              criteria=args.criteria)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

@@ -356,6 +356,26 @@ def test_the_outlier_rules_offered_are_the_ones_auto_knows():
         assert tuple(option.type.choices) == OUTLIER_RULES, name
 
 
+def test_the_criteria_offered_are_the_ones_auto_knows():
+    from demoscrub.detectors.select import CRITERIA
+
+    for name in ("clean", "influence", "review"):
+        option = next(p for p in cli.commands[name].params if p.name == "criterion")
+        assert tuple(option.type.choices) == CRITERIA, name
+
+
+def test_clean_judges_by_the_log_criterion_on_request_and_says_so(files):
+    d, _ = files
+    args = (d / "train.csv", d / "ref.csv", "--policy", "linear", "--seed", "1")
+    done = run("clean", *args, "--criterion", "log", "--out", d / "kept.csv")
+    assert done.exit_code == 0, done.output
+    assert "  validation log loss (knee " in done.output
+    refused = run("clean", *args, "--detector", "residual", "--criterion", "log",
+                  "--out", d / "other.csv")
+    assert refused.exit_code != 0 and not (d / "other.csv").exists()
+    assert "criterion" in refused.output and len(refused.output.strip().splitlines()) == 1
+
+
 def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     for name, bad_frac in (("clean", 0.0), ("bad", 0.1)):
         train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=bad_frac, seed=5)

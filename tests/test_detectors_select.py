@@ -8,6 +8,7 @@ import pytest
 from conftest import make_sets
 
 from demoscrub.data.demoset import DemoSet
+from demoscrub.detectors.residual import demonstration_losses
 from demoscrub.detectors.select import (
     AutoOptions,
     auto,
@@ -15,10 +16,13 @@ from demoscrub.detectors.select import (
     choose,
     choose_confirmed,
     choose_gated,
+    criterion_knee,
+    criterion_losses,
     significance_bound,
     split_reference,
     standard_error,
 )
+from demoscrub.errors import DemoscrubError
 from demoscrub.pipeline import clean, fit_policy
 
 
@@ -306,3 +310,48 @@ def test_the_teachers_policy_is_derived_only_for_candidates_whose_tolerance_it_w
         scores = candidate_scores(policy, train, anchor, AutoOptions(candidates=candidates),
                                   seed=0, quiet=True, validation=validation)
         assert (scores.tolerance_scale > 1.5) == widened, candidates
+
+
+def test_the_log_criterion_is_log1p_of_the_loss_over_the_knee_and_scale_free():
+    rng = np.random.default_rng(0)
+    losses = rng.gamma(0.5, 2.0, size=50)
+    np.testing.assert_array_equal(criterion_losses(losses, None), losses)
+    np.testing.assert_allclose(criterion_losses(losses, 0.3), np.log(0.3 + losses) - np.log(0.3))
+    np.testing.assert_allclose(criterion_losses(7.0 * losses, 7.0 * 0.3),
+                               criterion_losses(losses, 0.3))
+
+
+def test_under_the_log_criterion_one_far_row_cannot_outweigh_many_nearer_ones():
+    """Removal A halves 39 of 40 validation losses and leaves one 60x the teacher's typical one:
+    its mean squared loss is twice removing nothing's, its mean log loss well below it."""
+    none = np.ones(40)
+    a = np.full(40, 0.5)
+    a[7] = 60.0
+    removed = {(): 0, (1, 2): 2}
+    squared = {(): none, (1, 2): a}
+    assert choose(squared, removed) == ()
+    logged = {key: criterion_losses(values, 1.0) for key, values in squared.items()}
+    assert choose(logged, removed) == (1, 2)
+
+
+def test_the_knee_is_the_median_validation_loss_of_theta_hat_and_auto_reports_it():
+    train, ref, _ = make_sets(n_train=200, n_ref=80, seed=7)
+    policy, _ = fit_policy(train, "linear")
+    options = AutoOptions(criterion="log", rounds=1)
+    anchor, validation = split_reference(ref, options.validation_share, 3)
+    knee = criterion_knee(policy, validation, options)
+    expected = np.median(demonstration_losses(policy.module, validation.states,
+                                              validation.actions))
+    assert knee == pytest.approx(expected, rel=1e-12) and knee > 0
+    assert criterion_knee(policy, validation, AutoOptions()) is None
+    d = auto(policy, train, ref, options, seed=3).diagnostics
+    assert d["criterion"] == "log" and d["criterion_knee"] == pytest.approx(knee, rel=1e-12)
+    # The linear policy's re-fit removing nothing is theta_hat itself: its criterion is exact.
+    none = next(c for c in d["candidates"] if c["detector"] == "none")
+    held = demonstration_losses(policy.module, validation.states, validation.actions)
+    assert none["validation_loss"] == pytest.approx(np.log1p(held / knee).mean(), rel=1e-6)
+
+
+def test_an_unknown_criterion_is_refused_naming_the_known_ones():
+    with pytest.raises(DemoscrubError, match="unknown criterion 'mae'.*squared, log"):
+        AutoOptions(criterion="mae")

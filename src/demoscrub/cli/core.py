@@ -169,6 +169,15 @@ def influence_options(f):
         "keep the chi-square rule: docs/detectors.md).",
     )(f)
     f = click.option(
+        "--criterion",
+        type=click.Choice(("squared", "log")),  # select.CRITERIA (imported late)
+        default=None,
+        help="--detector auto: how each proposal's re-fit is judged on the held-out reference "
+        "rows; squared: their mean squared action error; log: the mean of log(1 + L / c), c "
+        "the policy's median error there, so that a few rows it gets far wrong anyway do not "
+        "decide (docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--rounds",
         type=click.IntRange(min=1),
         default=None,
@@ -191,6 +200,7 @@ DETECTOR_OPTIONS = {
     "refits": "refits",
     "candidates": "candidates",
     "outlier_rule": "outlier_rule",
+    "criterion": "criterion",
     "rounds": "rounds",
 }
 
@@ -457,6 +467,7 @@ def influence(
     refits,
     candidates,
     outlier_rule,
+    criterion,
     rounds,
     seed,
     as_json,
@@ -698,6 +709,7 @@ def clean(
     refits,
     candidates,
     outlier_rule,
+    criterion,
     rounds,
     seed,
     as_json,
@@ -862,8 +874,10 @@ def _choice_lines(d: dict) -> list[str]:
         lines.append(f"  {contradicted} rows record an action the other camera views of their "
                      f"moment contradict (elsewhere the views agree exactly): every proposal "
                      f"removes them first")
+    measure = ("validation loss" if d.get("criterion", "squared") == "squared" else
+               f"validation log loss (knee {d['criterion_knee']:.3g})")
     lines += [
-        f"  validation loss: removing nothing{beyond} {none['validation_loss']:.6g}, best "
+        f"  {measure}: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
         *_round_lines(d),

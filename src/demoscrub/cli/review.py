@@ -146,6 +146,7 @@ def review(
     neighbours,
     candidates,
     outlier_rule,
+    criterion,
     rounds,
     seed,
     as_json,

@@ -137,6 +137,12 @@ WIDENED = (
 #: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
 #: keeps the chi-square rule alone (``auto`` through session 9).
 OUTLIER_RULES = ("teacher", "gaussian")
+#: How a proposal's re-fit is judged on the validation part: ``squared``, the mean of each row's
+#: mean squared action error L (through session 14); ``log``, the mean of log(1 + L / c) with c
+#: the median L of theta_hat there (:func:`criterion_losses`): quadratic below the teacher's
+#: typical error, logarithmic far above it, so that a few validation rows the policy gets far
+#: wrong anyway cannot outweigh many it gets a little more right.
+CRITERIA = ("squared", "log")
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
@@ -174,8 +180,8 @@ class AutoOptions:
     rule; ``teacher``: widened by :func:`~demoscrub.detectors.kinematic.teacher_scale` on every
     reference row, measured and not taken: module docstring), and the most
     ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
-    11), and the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
-    end)."""
+    11), the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
+    end) and the validation ``criterion`` (:data:`CRITERIA`)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -190,6 +196,7 @@ class AutoOptions:
     kinematic_rule: str = "gaussian"
     rounds: int = 3
     race_bound: float | None = RACE_BOUND
+    criterion: str = "squared"
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -199,6 +206,9 @@ class AutoOptions:
             if rule not in OUTLIER_RULES:
                 raise DemoscrubError(f"unknown {kind} rule {rule!r}; expected one of "
                                      f"{', '.join(OUTLIER_RULES)}")
+        if self.criterion not in CRITERIA:
+            raise DemoscrubError(f"unknown criterion {self.criterion!r}; expected one of "
+                                 f"{', '.join(CRITERIA)}")
         unknown = [c for c in self.candidates if c not in CANDIDATES]
         if unknown or not self.candidates:
             raise DemoscrubError(
@@ -236,6 +246,24 @@ def split_reference(reference: DemoSet, share: float, seed: int) -> tuple[DemoSe
     fold = fold_assignment(reference, folds, seed)
     validation = fold == 0
     return reference.subset(~validation), reference.subset(validation)
+
+
+def criterion_knee(
+    policy: TrainedPolicy, validation: DemoSet, options: AutoOptions
+) -> float | None:
+    """c of the ``log`` criterion: the median validation loss of theta_hat (the policy before any
+    re-fit), the teacher's typical error; None for ``squared``."""
+    if options.criterion == "squared":
+        return None
+    losses = demonstration_losses(policy.module, validation.states, validation.actions,
+                                  options.batch_size)
+    return max(float(np.median(losses)), np.finfo(float).tiny)
+
+
+def criterion_losses(losses: np.ndarray, knee: float | None) -> np.ndarray:
+    """Each validation row's share of the criterion: its loss as is (``knee`` None, the squared
+    criterion), else log(1 + loss / knee)."""
+    return losses if knee is None else np.log1p(losses / knee)
 
 
 def validation_clusters(validation: DemoSet) -> np.ndarray | None:
@@ -447,7 +475,7 @@ def _held_bytes(policy: TrainedPolicy, demos: DemoSet) -> int:
 
 def refit_proposals(
     policy: TrainedPolicy, demos: DemoSet, masks: list[np.ndarray], validation: DemoSet,
-    options: AutoOptions, done=None,
+    options: AutoOptions, done=None, knee: float | None = None,
 ) -> tuple[list[np.ndarray], list[object | None], list[bool]]:
     """Every proposal's re-fit without its ``masks`` rows (warm started from theta_hat, the same
     ridge penalty, ``options.refit_max_iter`` float32 L-BFGS iterations): the validation
@@ -456,7 +484,7 @@ def refit_proposals(
     ``options.race_bound`` standard errors behind the best is not taken further (its losses
     are those at the pause, its model None), the rest continue to the end as if never paused.
     The first mask (removing nothing more) is always taken to the end; ``done`` is called as
-    each re-fit ends."""
+    each re-fit ends. The losses are :func:`criterion_losses` with ``knee``."""
     l2 = policy_l2(policy)
     budget = options.refit_max_iter
     pause = budget
@@ -466,8 +494,9 @@ def refit_proposals(
 
     def validation_losses(fit: StagedRefit) -> tuple[np.ndarray, object]:
         model = fit.model()
-        return demonstration_losses(model, validation.states, validation.actions,
-                                    options.batch_size), model
+        return criterion_losses(demonstration_losses(model, validation.states,
+                                                     validation.actions, options.batch_size),
+                                knee), model
 
     def start(mask: np.ndarray) -> tuple[StagedRefit, np.ndarray, object]:
         fit = StagedRefit(policy.module, demos.states[~mask], demos.actions[~mask], l2=l2)
@@ -711,10 +740,12 @@ def choice_round(
     quiet: bool,
     reused: dict | None = None,
     label: str = "choosing the detector (re-fits)",
+    knee: float | None = None,
 ) -> Round:
     """One choice (module docstring, steps 2-4) on the training ``rows`` (sorted) of ``train``,
     the policy ``policy`` derived on them; with what an earlier round found ``reused``
-    (:meth:`Round.reused`) a later round, chosen by :func:`choose_gated`."""
+    (:meth:`Round.reused`) a later round, chosen by :func:`choose_gated`; the re-fits judged
+    by :func:`criterion_losses` with ``knee``."""
     demos = train.subset(rows)
     scores = candidate_scores(policy, demos, anchor, options, seed, quiet,
                               validation if options.outlier_rule == "teacher" else None,
@@ -729,7 +760,7 @@ def choice_round(
     proposals, masks = propose(scores, options.alphas, labels, len(demos), settled)
     with progress_bar(label, len(masks), quiet) as bar:
         each, models, early = refit_proposals(policy, demos, list(masks.values()), validation,
-                                              options, done=bar.advance)
+                                              options, done=bar.advance, knee=knee)
     losses = dict(zip(masks, each, strict=True))
     stopped = {key for key, early in zip(masks, early, strict=True) if early}
     finished = {key: loss for key, loss in losses.items() if key not in stopped}
@@ -807,15 +838,16 @@ def auto(
             ],
         }
         return fallback
+    knee = criterion_knee(policy, validation, options)
     rounds = [choice_round(policy, train, np.arange(len(train)), anchor, validation, options,
-                           seed, quiet)]
+                           seed, quiet, knee=knee)]
     while rounds[-1].name != "none" and len(rounds) < options.rounds:
         last = rounds[-1]
         kept = np.setdiff1d(last.rows, last.removed)
         refitted = replace(policy, module=last.model)
         rounds.append(choice_round(
             refitted, train, kept, anchor, validation, options, seed, quiet,
-            last.reused(kept), f"round {len(rounds) + 1}: choosing again (re-fits)",
+            last.reused(kept), f"round {len(rounds) + 1}: choosing again (re-fits)", knee,
         ))
     removing = [r for r in rounds if r.name != "none"]
     final = removing[-1] if removing else rounds[0]
@@ -841,6 +873,8 @@ def auto(
         "choice_rounds": [r.summary() for r in rounds],
         "n_anchor": len(anchor),
         "n_validation": len(validation),
+        "criterion": options.criterion,
+        "criterion_knee": knee,
         "refits": sum(len(r.masks) for r in rounds),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
         "race_iter": RACE_ITER,
