@@ -57,7 +57,7 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
               kinematic_rules=False, without_sides=False, sides_only=False,
-              criteria=False) -> list[dict]:
+              criteria=False, put_back=None, base_options=None) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -69,7 +69,8 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     ``without_sides``: `auto` (``most_rounds``) with its default candidates against them and
     ``sides``, ``sides+cv`` (``sides_only``: the latter alone); ``criteria``: `auto`
     (``most_rounds``) judging the re-fits by the squared validation criterion against the log
-    one, and the log one with ``sides``, ``sides+cv`` among the candidates."""
+    one, and the log one with ``sides``, ``sides+cv`` among the candidates; ``put_back`` (a
+    list of quantiles): `auto` with ``base_options`` putting back at each."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -116,6 +117,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
                         candidates=(*options.candidates, "sides", "sides+cv"))
         variants = [*((f"criterion {c}", replace(options, criterion=c), base)
                       for c in ("squared", "log")), ("criterion log, sides", sides, base)]
+    if put_back:
+        variants = [(f"put back {q:g}", replace(base_options, put_back=q), base)
+                    for q in put_back]
     rows = []
     for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
@@ -160,8 +164,19 @@ def main() -> None:
     parser.add_argument("--criteria", action="store_true",
                         help="compare the squared validation criterion with the log one (and "
                         "it with sides, sides+cv)")
+    parser.add_argument("--put-back", nargs="+", type=float,
+                        help="auto (--rounds, --criterion, --with-sides) putting back at each of "
+                        "these quantiles of the teacher's held-out losses")
+    parser.add_argument("--criterion", default=AutoOptions().criterion,
+                        help="with --put-back: the validation criterion")
+    parser.add_argument("--with-sides", action="store_true",
+                        help="with --put-back: sides and sides+cv among the candidates")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
+    base_options = AutoOptions(rounds=args.rounds, criterion=args.criterion)
+    if args.with_sides:
+        base_options = replace(base_options,
+                               candidates=(*base_options.candidates, "sides", "sides+cv"))
     start = time.perf_counter()
     rows = []
     for regime in args.regimes:
@@ -179,7 +194,8 @@ def main() -> None:
                               lag_rules=args.lag_rules,
                               kinematic_rules=args.kinematic_rules,
                               without_sides=args.sides, sides_only=args.sides_only,
-                              criteria=args.criteria)
+                              criteria=args.criteria, put_back=args.put_back,
+                              base_options=base_options)
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

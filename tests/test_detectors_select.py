@@ -18,11 +18,13 @@ from demoscrub.detectors.select import (
     choose_gated,
     criterion_knee,
     criterion_losses,
+    put_back_rows,
     significance_bound,
     split_reference,
     standard_error,
 )
 from demoscrub.errors import DemoscrubError
+from demoscrub.handling import algorithm1
 from demoscrub.pipeline import clean, fit_policy
 
 
@@ -355,3 +357,45 @@ def test_the_knee_is_the_median_validation_loss_of_theta_hat_and_auto_reports_it
 def test_an_unknown_criterion_is_refused_naming_the_known_ones():
     with pytest.raises(DemoscrubError, match="unknown criterion 'mae'.*squared, log"):
         AutoOptions(criterion="mae")
+
+
+def test_put_back_returns_the_rows_the_model_gets_right_and_never_the_misleading_ones():
+    train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=11)
+    policy, _ = fit_policy(train, "linear")
+    mask = np.zeros(len(train), dtype=bool)
+    mask[::3] = True  # 100 clean rows proposed for removal, and 50 more made misleading
+    demos = train.subset(np.arange(len(train)))
+    wrong = np.flatnonzero(mask)[::2]
+    demos.actions[wrong] += 3.0
+    held = demonstration_losses(policy.module, ref.states, ref.actions)
+    back = put_back_rows(policy.module, demos, mask, held, 0.5, None)
+    assert back.shape == (mask.sum(),)
+    assert not back[::2].any()  # every misleading row stays out
+    assert 0.3 <= back[1::2].mean() <= 0.7  # clean rows beat the median about half the time
+    # The quantile is the criterion's: under log(1 + L / c) the same rows go back.
+    knee = float(np.median(held))
+    np.testing.assert_array_equal(
+        put_back_rows(policy.module, demos, mask, criterion_losses(held, knee), 0.5, knee), back)
+    wider = put_back_rows(policy.module, demos, mask, held, 0.9, None)
+    assert (wider >= back).all() and wider.sum() > back.sum() and not wider[::2].any()
+
+
+def test_auto_puts_back_what_its_re_fit_gets_right_and_algorithm1_removes_the_rest():
+    train, ref, bad = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=6)
+    policy, _ = fit_policy(train, "mlp", seed=2)
+    once = auto(policy, train, ref, AutoOptions(rounds=1), seed=2)
+    back = auto(policy, train, ref, AutoOptions(rounds=1, put_back=0.9), seed=2)
+    d = back.diagnostics
+    without = set(algorithm1(once.score, once.diagnostics["alpha"]).removed.tolist())
+    removed = algorithm1(back.score, d["alpha"]).removed
+    assert d["n_put_back"] > 0 and d["choice_rounds"][0]["n_put_back"] == d["n_put_back"]
+    assert len(removed) == d["n_removed_chosen"] == len(without) - d["n_put_back"]
+    assert set(removed.tolist()) < without
+    assert np.isin(removed, bad).mean() >= np.isin(sorted(without), bad).mean()
+    assert sum(c["put_back"] for c in d["candidates"]) == 1
+
+
+def test_put_back_outside_the_open_unit_interval_is_refused():
+    for value in (0.0, 1.0, 1.5):
+        with pytest.raises(DemoscrubError, match="put_back must lie in"):
+            AutoOptions(put_back=value)

@@ -181,7 +181,9 @@ class AutoOptions:
     reference row, measured and not taken: module docstring), and the most
     ``rounds`` of choosing again on what a choice keeps (1: choose once, as through session
     11), the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
-    end) and the validation ``criterion`` (:data:`CRITERIA`)."""
+    end), the validation ``criterion`` (:data:`CRITERIA`) and ``put_back``, the quantile of the
+    teacher's held-out losses below which a chosen removal's rows go back
+    (:func:`put_back_rows`; None: none do)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -197,6 +199,7 @@ class AutoOptions:
     rounds: int = 3
     race_bound: float | None = RACE_BOUND
     criterion: str = "squared"
+    put_back: float | None = None
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -225,6 +228,8 @@ class AutoOptions:
         positive("rounds", self.rounds)
         if self.race_bound is not None:
             positive("race_bound", self.race_bound)
+        if self.put_back is not None and not 0 < self.put_back < 1:
+            raise DemoscrubError(f"put_back must lie in (0, 1), got {self.put_back}")
         positive("batch_size", self.batch_size)
         if self.workers is not None:
             positive("workers", self.workers)
@@ -531,6 +536,22 @@ def refit_proposals(
     return losses, models, stopped
 
 
+def put_back_rows(
+    model, demos: DemoSet, mask: np.ndarray, validation_losses: np.ndarray, quantile: float,
+    knee: float | None, batch_size: int = 8192,
+) -> np.ndarray:
+    """Which of the ``mask`` rows the ``model`` re-fitted without them predicts as well as the
+    ``quantile`` of the teacher's held-out rows (``validation_losses``, the criterion's, under
+    the same model): a demonstration the policy derived without it gets right, at the teacher's
+    own accuracy, did not mislead it. Boolean over ``mask``'s rows, in order."""
+    rows = np.flatnonzero(mask)
+    if model is None or not len(rows):
+        return np.zeros(len(rows), dtype=bool)
+    losses = criterion_losses(demonstration_losses(model, demos.states[rows],
+                                                   demos.actions[rows], batch_size), knee)
+    return losses <= np.quantile(validation_losses, quantile)
+
+
 def standard_error(difference: np.ndarray, clusters: np.ndarray | None) -> float:
     """Standard error of the mean of ``difference``, cluster-robust over ``clusters`` (the
     validation episodes: frames of one episode err together, and treating them as independent
@@ -686,6 +707,15 @@ class Round:
     lag_shift: float = 0.0
     kinematic_scale: float = 1.0
     sides: tuple[np.ndarray, float] | None = None
+    put_back: tuple[tuple, tuple] | None = None
+
+    @property
+    def n_put_back(self) -> int:
+        """How many rows of the proposal first chosen went back (0 when the choice is another)."""
+        if self.put_back is None or self.chosen != self.put_back[1]:
+            return 0
+        first, then = self.put_back
+        return int(self.masks[first].sum() - self.masks[then].sum())
 
     def reused(self, kept: np.ndarray) -> dict:
         """What the next round, on the ``kept`` rows, takes over from this one."""
@@ -711,7 +741,8 @@ class Round:
         return [
             {"detector": detector, "alpha": a, "n_removed": int(self.masks[key].sum()),
              "validation_loss": float(self.losses[key].mean()),
-             "stopped_early": key in self.stopped}
+             "stopped_early": key in self.stopped,
+             "put_back": self.put_back is not None and key == self.put_back[1]}
             for key in self.masks
             for detector, a in self.proposals[key]
         ]
@@ -721,7 +752,8 @@ class Round:
         removing nothing more and of the choice, the re-fits."""
         return {
             "chosen": self.name, "alpha": self.alpha, "n_rows": len(self.rows),
-            "n_removed": self.n_removed, "refits": len(self.masks),
+            "n_removed": self.n_removed, "n_put_back": self.n_put_back,
+            "refits": len(self.masks),
             "refits_stopped_early": len(self.stopped),
             "validation_loss_none": float(self.losses[next(iter(self.masks))].mean()),
             "validation_loss_chosen": float(self.losses[self.chosen].mean()),
@@ -766,15 +798,38 @@ def choice_round(
     finished = {key: loss for key, loss in losses.items() if key not in stopped}
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     clusters = validation_clusters(validation)
-    if reused is None:
-        chosen = choose(finished, removed, clusters)
-    else:  # the bound counts every proposal looked at, stopped early or not
-        chosen = choose_gated(finished, removed, clusters,
-                              bound=significance_bound(len(masks) - 1))
+
+    def pick() -> tuple:
+        if reused is None:
+            return choose(finished, removed, clusters)
+        # the bound counts every proposal looked at, stopped early or not
+        return choose_gated(finished, removed, clusters, bound=significance_bound(len(masks) - 1))
+
+    chosen = pick()
+    models = dict(zip(masks, models, strict=True))
+    put_back = None
+    if options.put_back is not None and labels is None and chosen != next(iter(masks)):
+        back = put_back_rows(models[chosen], demos, masks[chosen], losses[chosen],
+                             options.put_back, knee, options.batch_size)
+        mask = masks[chosen].copy()
+        mask[np.flatnonzero(mask)[back]] = False
+        if settled is not None:
+            mask |= settled  # what the views contradict never goes back
+        key = tuple(np.flatnonzero(mask))
+        if key not in masks:
+            with progress_bar("putting back (re-fit)", 1, quiet) as bar:
+                (loss,), (refitted,), _ = refit_proposals(
+                    policy, demos, [mask], validation, replace(options, race_bound=None),
+                    done=bar.advance, knee=knee)
+            proposals[key], masks[key], models[key] = list(proposals[chosen]), mask, refitted
+            losses[key] = finished[key] = loss
+            removed[key] = int(mask.sum())
+            put_back = (chosen, key)
+            chosen = pick()
     name, alpha = proposals[chosen][0]
-    model = models[list(masks).index(chosen)]  # the next round's theta_hat
-    return Round(rows, dict(scores), proposals, masks, losses, model, chosen, name, alpha,
-                 settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides)
+    return Round(rows, dict(scores), proposals, masks, losses, models[chosen], chosen, name,
+                 alpha, settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides,
+                 put_back)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -858,7 +913,15 @@ def auto(
         RANKING_WHEN_NONE if RANKING_WHEN_NONE in final.scores else next(iter(final.scores))
     )
     score = final.scores[scored_by]
-    if final is not rounds[0]:
+    if final.n_put_back:
+        # Algorithm 1 cannot leave out the rows put back: every round's rows are put first, and
+        # alpha is where it stops right after them.
+        order = [_removal_order(r) for r in removing]
+        score = removed_first(score, order, len(train), final.rows)
+        settled = np.zeros(len(train), dtype=bool)
+        settled[np.concatenate(order)] = True
+        alpha = alpha_removing_only(score, settled)
+    elif final is not rounds[0]:
         earlier = [_removal_order(r) for r in removing[:-1]]
         score = removed_first(score, earlier, len(train), final.rows)
     elif name == "none" and final.settled is not None:
@@ -877,6 +940,7 @@ def auto(
         "criterion_knee": knee,
         "refits": sum(len(r.masks) for r in rounds),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
+        "n_put_back": sum(r.n_put_back for r in rounds),
         "race_iter": RACE_ITER,
         "race_bound": options.race_bound,
         "tolerance_scale": rounds[0].tolerance_scale,
