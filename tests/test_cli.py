@@ -364,6 +364,24 @@ def test_the_criteria_offered_are_the_ones_auto_knows():
         assert tuple(option.type.choices) == CRITERIA, name
 
 
+def test_clean_puts_back_what_the_re_fit_gets_right_and_says_how_many(tmp_path):
+    train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=6)
+    write_demoset(train, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    args = (tmp_path / "train.csv", tmp_path / "ref.csv", "--policy", "mlp", "--seed", "2",
+            "--rounds", "1")
+    outputs = {}
+    for name, quantile in (("none", "0"), ("back", "0.9")):
+        done = run("clean", *args, "--put-back", quantile, "--out", tmp_path / f"{name}.csv")
+        assert done.exit_code == 0, done.output
+        outputs[name] = done.output
+    assert "were put back" not in outputs["none"]
+    line = next(x for x in outputs["back"].splitlines() if "were put back" in x)
+    n = int(line.split()[0])
+    assert n > 0 and "90% quantile" in line
+    assert len(pd.read_csv(tmp_path / "back.csv")) == len(pd.read_csv(tmp_path / "none.csv")) + n
+
+
 def test_clean_judges_by_the_log_criterion_on_request_and_says_so(files):
     d, _ = files
     args = (d / "train.csv", d / "ref.csv", "--policy", "linear", "--seed", "1")

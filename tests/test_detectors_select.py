@@ -395,7 +395,7 @@ def test_auto_puts_back_what_its_re_fit_gets_right_and_algorithm1_removes_the_re
     assert sum(c["put_back"] for c in d["candidates"]) == 1
 
 
-def test_put_back_outside_the_open_unit_interval_is_refused():
-    for value in (0.0, 1.0, 1.5):
+def test_put_back_outside_zero_to_one_is_refused():
+    for value in (-0.1, 1.0, 1.5):
         with pytest.raises(DemoscrubError, match="put_back must lie in"):
             AutoOptions(put_back=value)

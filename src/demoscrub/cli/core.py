@@ -178,6 +178,14 @@ def influence_options(f):
         "decide (docs/detectors.md).",
     )(f)
     f = click.option(
+        "--put-back",
+        type=click.FloatRange(0, 1, max_open=True),
+        default=None,
+        help="--detector auto: after each choice, the chosen rows go back that the policy "
+        "re-fitted without them predicts as well as this quantile of the teacher's held-out "
+        "rows (0: none go back; docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--rounds",
         type=click.IntRange(min=1),
         default=None,
@@ -201,6 +209,7 @@ DETECTOR_OPTIONS = {
     "candidates": "candidates",
     "outlier_rule": "outlier_rule",
     "criterion": "criterion",
+    "put_back": "put_back",
     "rounds": "rounds",
 }
 
@@ -468,6 +477,7 @@ def influence(
     candidates,
     outlier_rule,
     criterion,
+    put_back,
     rounds,
     seed,
     as_json,
@@ -710,6 +720,7 @@ def clean(
     candidates,
     outlier_rule,
     criterion,
+    put_back,
     rounds,
     seed,
     as_json,
@@ -882,6 +893,10 @@ def _choice_lines(d: dict) -> list[str]:
         f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
         *_round_lines(d),
     ]
+    if d.get("n_put_back"):
+        lines.append(f"  {d['n_put_back']} of the chosen rows were put back: the policy "
+                     f"re-fitted without them predicts them within the {d['put_back']:.0%} "
+                     f"quantile of its losses on the teacher's held-out rows (--put-back)")
     if d.get("rough_kept_rows"):
         lines.append(f"  kept {d['rough_kept_rows']} rows of {d['rough_kept_episodes']} episodes "
                      f"as rough from frame to frame as a careless operator's: removing them did "

@@ -147,6 +147,7 @@ def review(
     candidates,
     outlier_rule,
     criterion,
+    put_back,
     rounds,
     seed,
     as_json,

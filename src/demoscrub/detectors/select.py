@@ -183,7 +183,7 @@ class AutoOptions:
     11), the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
     end), the validation ``criterion`` (:data:`CRITERIA`) and ``put_back``, the quantile of the
     teacher's held-out losses below which a chosen removal's rows go back
-    (:func:`put_back_rows`; None: none do)."""
+    (:func:`put_back_rows`; None or 0: none do)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -228,8 +228,8 @@ class AutoOptions:
         positive("rounds", self.rounds)
         if self.race_bound is not None:
             positive("race_bound", self.race_bound)
-        if self.put_back is not None and not 0 < self.put_back < 1:
-            raise DemoscrubError(f"put_back must lie in (0, 1), got {self.put_back}")
+        if self.put_back is not None and not 0 <= self.put_back < 1:
+            raise DemoscrubError(f"put_back must lie in [0, 1), got {self.put_back}")
         positive("batch_size", self.batch_size)
         if self.workers is not None:
             positive("workers", self.workers)
@@ -808,7 +808,7 @@ def choice_round(
     chosen = pick()
     models = dict(zip(masks, models, strict=True))
     put_back = None
-    if options.put_back is not None and labels is None and chosen != next(iter(masks)):
+    if options.put_back and labels is None and chosen != next(iter(masks)):
         back = put_back_rows(models[chosen], demos, masks[chosen], losses[chosen],
                              options.put_back, knee, options.batch_size)
         mask = masks[chosen].copy()
@@ -941,6 +941,7 @@ def auto(
         "refits": sum(len(r.masks) for r in rounds),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
         "n_put_back": sum(r.n_put_back for r in rounds),
+        "put_back": options.put_back,
         "race_iter": RACE_ITER,
         "race_bound": options.race_bound,
         "tolerance_scale": rounds[0].tolerance_scale,
