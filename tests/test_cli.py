@@ -382,12 +382,14 @@ def test_clean_puts_back_what_the_re_fit_gets_right_and_says_how_many(tmp_path):
     assert len(pd.read_csv(tmp_path / "back.csv")) == len(pd.read_csv(tmp_path / "none.csv")) + n
 
 
-def test_clean_judges_by_the_log_criterion_on_request_and_says_so(files):
+def test_clean_judges_by_the_criterion_asked_for_and_says_which(files):
     d, _ = files
     args = (d / "train.csv", d / "ref.csv", "--policy", "linear", "--seed", "1")
-    done = run("clean", *args, "--criterion", "log", "--out", d / "kept.csv")
-    assert done.exit_code == 0, done.output
-    assert "  validation log loss (knee " in done.output
+    default = run("clean", *args, "--out", d / "kept.csv")
+    squared = run("clean", *args, "--criterion", "squared", "--out", d / "squared.csv")
+    assert default.exit_code == 0 and squared.exit_code == 0, default.output + squared.output
+    assert "  validation loss, mean log(1 + L / " in default.output
+    assert "  validation loss: removing nothing" in squared.output
     refused = run("clean", *args, "--detector", "residual", "--criterion", "log",
                   "--out", d / "other.csv")
     assert refused.exit_code != 0 and not (d / "other.csv").exists()
@@ -412,4 +414,4 @@ def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     chose = next(line for line in some.output.splitlines() if line.startswith("auto: chose"))
     detector = chose.split()[2]
     assert detector != "to" and f"{detector} scores: negative proportion" in some.output
-    assert "validation loss: removing nothing" in some.output
+    assert "  validation loss, mean log(1 + L / " in some.output

@@ -345,7 +345,7 @@ def test_the_knee_is_the_median_validation_loss_of_theta_hat_and_auto_reports_it
     expected = np.median(demonstration_losses(policy.module, validation.states,
                                               validation.actions))
     assert knee == pytest.approx(expected, rel=1e-12) and knee > 0
-    assert criterion_knee(policy, validation, AutoOptions()) is None
+    assert criterion_knee(policy, validation, AutoOptions(criterion="squared")) is None
     d = auto(policy, train, ref, options, seed=3).diagnostics
     assert d["criterion"] == "log" and d["criterion_knee"] == pytest.approx(knee, rel=1e-12)
     # The linear policy's re-fit removing nothing is theta_hat itself: its criterion is exact.
@@ -355,7 +355,7 @@ def test_the_knee_is_the_median_validation_loss_of_theta_hat_and_auto_reports_it
 
 
 def test_an_unknown_criterion_is_refused_naming_the_known_ones():
-    with pytest.raises(DemoscrubError, match="unknown criterion 'mae'.*squared, log"):
+    with pytest.raises(DemoscrubError, match="unknown criterion 'mae'.*log, squared"):
         AutoOptions(criterion="mae")
 
 

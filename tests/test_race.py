@@ -140,7 +140,8 @@ def test_the_race_leaves_autos_choice_and_scores_as_they_were(problem):
     assert "stopped after" not in "\n".join(_choice_lines(w))
     # The best named is a re-fit taken to the end, as without the race.
     def losses_line(diagnostics):
-        return next(line for line in _choice_lines(diagnostics) if "validation loss:" in line)
+        return next(line for line in _choice_lines(diagnostics)
+                    if line.startswith("  validation loss"))
 
     assert losses_line(d) == losses_line(w)
     # The teacher's frames set temporal's zero point, and clean says so when they move it.

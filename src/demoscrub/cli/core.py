@@ -170,12 +170,12 @@ def influence_options(f):
     )(f)
     f = click.option(
         "--criterion",
-        type=click.Choice(("squared", "log")),  # select.CRITERIA (imported late)
+        type=click.Choice(("log", "squared")),  # select.CRITERIA (imported late)
         default=None,
         help="--detector auto: how each proposal's re-fit is judged on the held-out reference "
-        "rows; squared: their mean squared action error; log: the mean of log(1 + L / c), c "
-        "the policy's median error there, so that a few rows it gets far wrong anyway do not "
-        "decide (docs/detectors.md).",
+        "rows; log (default): the mean of log(1 + L / c), L a row's mean squared action error "
+        "and c the policy's median L there, so that a few rows it gets far wrong anyway do not "
+        "decide; squared: the mean of L (docs/detectors.md).",
     )(f)
     f = click.option(
         "--put-back",
@@ -886,7 +886,7 @@ def _choice_lines(d: dict) -> list[str]:
                      f"moment contradict (elsewhere the views agree exactly): every proposal "
                      f"removes them first")
     measure = ("validation loss" if d.get("criterion", "squared") == "squared" else
-               f"validation log loss (knee {d['criterion_knee']:.3g})")
+               f"validation loss, mean log(1 + L / {d['criterion_knee']:.3g})")
     lines += [
         f"  {measure}: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "

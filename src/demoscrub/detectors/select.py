@@ -42,7 +42,13 @@ nothing fitted to any benchmark:
 3. Every candidate, handled by Algorithm 1 at each alpha of the grid (and removing nothing),
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
-   by its mean loss on the validation part. The re-fits are paused after :data:`RACE_ITER`
+   on the validation part by the mean of log(1 + L / c) over its rows, L a row's mean squared
+   action error and c theta_hat's median L there (:data:`CRITERIA`; the mean of L itself
+   through session 14). A policy is judged by how many states it gets right; under the mean of
+   L a few validation rows it gets far wrong whatever is removed outweighed many it gets a
+   little more right, and on the benchmark's small sets the log criterion recovered more of
+   the PCR gap (``sessions`` 0.37 -> 0.50, ``mocap`` 0.71 -> 0.83 over every kind and share;
+   benchmarks/README.md, session 15). The re-fits are paused after :data:`RACE_ITER`
    iterations: one then more than :data:`RACE_BOUND` standard errors behind the best proposal
    stops there, out of the choice; the others go on as if never paused (:func:`refit_proposals`).
 4. The choice is the proposal that removes the fewest demonstrations among those whose validation
@@ -137,12 +143,12 @@ WIDENED = (
 #: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
 #: keeps the chi-square rule alone (``auto`` through session 9).
 OUTLIER_RULES = ("teacher", "gaussian")
-#: How a proposal's re-fit is judged on the validation part: ``squared``, the mean of each row's
-#: mean squared action error L (through session 14); ``log``, the mean of log(1 + L / c) with c
-#: the median L of theta_hat there (:func:`criterion_losses`): quadratic below the teacher's
-#: typical error, logarithmic far above it, so that a few validation rows the policy gets far
-#: wrong anyway cannot outweigh many it gets a little more right.
-CRITERIA = ("squared", "log")
+#: How a proposal's re-fit is judged on the validation part: ``log`` (the default), the mean of
+#: log(1 + L / c) with L each row's mean squared action error and c the median L of theta_hat
+#: there (:func:`criterion_losses`): linear in L below the teacher's typical error, logarithmic
+#: far above it, so that a few validation rows the policy gets far wrong anyway cannot outweigh
+#: many it gets a little more right; ``squared``, the mean of L (through session 14).
+CRITERIA = ("log", "squared")
 #: The least validation demonstrations a choice is made on; fewer and cv-residual is used as is.
 MIN_VALIDATION = 10
 #: The paper's alpha, used when there is too little reference data to choose one.
@@ -198,7 +204,7 @@ class AutoOptions:
     kinematic_rule: str = "gaussian"
     rounds: int = 3
     race_bound: float | None = RACE_BOUND
-    criterion: str = "squared"
+    criterion: str = "log"
     put_back: float | None = None
 
     def __post_init__(self) -> None:
