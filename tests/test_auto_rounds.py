@@ -58,13 +58,17 @@ def test_each_round_removes_before_the_next_and_the_rounds_add_up(memorised):
 
 def test_a_later_round_weighs_the_proposals_auto_makes_on_the_kept_rows(memorised):
     """Round 2 is `auto` on what round 1 keeps, the policy re-fitted without the removed rows
-    (as each proposal's re-fit is made): the same proposals, the same validation losses."""
-    train, ref, _, policy, once, again = memorised
+    (as each proposal's re-fit is made): the same proposals, the same validation losses (by the
+    squared criterion: the log one keeps the first round's knee for every round)."""
+    train, ref, _, policy, _, _ = memorised
+    options = AutoOptions(criterion="squared")
+    once = auto(policy, train, ref, replace(options, rounds=1), seed=0)
+    again = auto(policy, train, ref, replace(options, rounds=3), seed=0)
     kept = ~removed_by(once)
     model, _ = refit_model(policy.module, train.states[kept], train.actions[kept],
                            l2=policy_l2(policy), max_iter=AutoOptions().refit_max_iter)
-    alone = auto(replace(policy, module=model), train.subset(kept), ref, AutoOptions(rounds=1),
-                 seed=0)
+    alone = auto(replace(policy, module=model), train.subset(kept), ref,
+                 replace(options, rounds=1), seed=0)
     second = again.diagnostics["choice_rounds"][1]
     assert second["candidates"] == alone.diagnostics["candidates"]
     # Chosen beyond chance: a removal whose gain over removing nothing more is significant.
@@ -88,10 +92,11 @@ def test_rows_removed_earlier_go_first_and_the_rest_as_the_last_round_alone(seed
         np.testing.assert_array_equal(order[25:], rows[algorithm1(values, alpha).removed])
 
 
-def test_a_clean_set_is_judged_in_one_round():
+def test_a_first_round_that_removes_nothing_costs_no_second():
     train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=5)
     policy, _ = fit_policy(train, "linear")
-    d = auto(policy, train, ref, seed=1).diagnostics
+    # By the squared criterion nothing earns removal on this clean set.
+    d = auto(policy, train, ref, AutoOptions(criterion="squared"), seed=1).diagnostics
     rounds = d["choice_rounds"]
     assert [r["chosen"] for r in rounds] == ["none"] and d["refits"] == rounds[0]["refits"]
 

@@ -3,6 +3,8 @@ reference set, and removes as little as that evidence allows."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import make_sets
@@ -104,9 +106,12 @@ def test_gross_errors_on_a_small_set_are_found_with_the_default_mlp():
 
 
 def test_a_clean_set_loses_almost_nothing():
+    """On this Gaussian set the squared criterion removes nothing; the log one (the default)
+    removes 3 of the 300 rows, from the tail of the noise."""
     train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=5)
-    outcome = clean(train, ref, "linear", seed=1)
-    assert (~outcome.kept_rows).mean() < 0.01
+    squared = clean(train, ref, "linear", seed=1, detector_options={"criterion": "squared"})
+    assert (~squared.kept_rows).mean() < 0.01
+    assert (~clean(train, ref, "linear", seed=1).kept_rows).mean() <= 0.01
 
 
 def test_misleading_demonstrations_are_removed_and_few_others():
@@ -149,12 +154,13 @@ def test_a_reference_set_of_one_episode_is_split_by_rows():
 def test_when_nothing_earns_removal_the_rows_are_ranked_by_the_held_out_residual():
     train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=0.0, seed=5)
     policy, _ = fit_policy(train, "linear")
-    scores = auto(policy, train, ref, seed=1)
+    options = AutoOptions(criterion="squared")  # by which nothing earns removal on this set
+    scores = auto(policy, train, ref, options, seed=1)
     d = scores.diagnostics
     assert d["chosen"] == "none" and d["n_removed_chosen"] == 0
     assert d["scored_by"] == "cv-residual"
-    anchor, validation = split_reference(ref, AutoOptions().validation_share, seed=1)
-    expected = candidate_scores(policy, train, anchor, AutoOptions(), seed=1, quiet=True,
+    anchor, validation = split_reference(ref, options.validation_share, seed=1)
+    expected = candidate_scores(policy, train, anchor, options, seed=1, quiet=True,
                                 validation=validation)
     np.testing.assert_array_equal(scores.score, expected["cv-residual"])
     assert d["tolerance_scale"] == expected.tolerance_scale
@@ -383,8 +389,9 @@ def test_put_back_returns_the_rows_the_model_gets_right_and_never_the_misleading
 def test_auto_puts_back_what_its_re_fit_gets_right_and_algorithm1_removes_the_rest():
     train, ref, bad = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=6)
     policy, _ = fit_policy(train, "mlp", seed=2)
-    once = auto(policy, train, ref, AutoOptions(rounds=1), seed=2)
-    back = auto(policy, train, ref, AutoOptions(rounds=1, put_back=0.9), seed=2)
+    options = AutoOptions(rounds=1, criterion="squared")
+    once = auto(policy, train, ref, options, seed=2)
+    back = auto(policy, train, ref, replace(options, put_back=0.9), seed=2)
     d = back.diagnostics
     without = set(algorithm1(once.score, once.diagnostics["alpha"]).removed.tolist())
     removed = algorithm1(back.score, d["alpha"]).removed

@@ -43,7 +43,8 @@ nothing fitted to any benchmark:
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
    on the validation part by the mean of log(1 + L / c) over its rows, L a row's mean squared
-   action error and c theta_hat's median L there (:data:`CRITERIA`; the mean of L itself
+   action error and c theta_hat's median L there (the first round's for every round;
+   :data:`CRITERIA`; the mean of L itself
    through session 14). A policy is judged by how many states it gets right; under the mean of
    L a few validation rows it gets far wrong whatever is removed outweighed many it gets a
    little more right, and on the benchmark's small sets the log criterion recovered more of
@@ -693,8 +694,9 @@ class Round:
     ``rough`` ones, what a later round reuses: the ``tolerance_scale`` and the kinematic
     ``misfit_squared`` with its ``kinematic_scale`` and ``sides``' z and tolerance, the
     proposals whose re-fits ``stopped``
-    early (:func:`refit_proposals`; their losses are those at the pause) and ``temporal``'s
-    ``lag_shift``."""
+    early (:func:`refit_proposals`; their losses are those at the pause), ``temporal``'s
+    ``lag_shift``, the proposal first chosen and the one ``put_back`` made of it (None when no
+    row went back) and the criterion's ``knee``."""
 
     rows: np.ndarray
     scores: dict
@@ -714,6 +716,7 @@ class Round:
     kinematic_scale: float = 1.0
     sides: tuple[np.ndarray, float] | None = None
     put_back: tuple[tuple, tuple] | None = None
+    knee: float | None = None
 
     @property
     def n_put_back(self) -> int:
@@ -783,7 +786,7 @@ def choice_round(
     """One choice (module docstring, steps 2-4) on the training ``rows`` (sorted) of ``train``,
     the policy ``policy`` derived on them; with what an earlier round found ``reused``
     (:meth:`Round.reused`) a later round, chosen by :func:`choose_gated`; the re-fits judged
-    by :func:`criterion_losses` with ``knee``."""
+    by :func:`criterion_losses` with ``knee`` (the first round's :func:`criterion_knee`)."""
     demos = train.subset(rows)
     scores = candidate_scores(policy, demos, anchor, options, seed, quiet,
                               validation if options.outlier_rule == "teacher" else None,
@@ -835,7 +838,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     return Round(rows, dict(scores), proposals, masks, losses, models[chosen], chosen, name,
                  alpha, settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides,
-                 put_back)
+                 put_back, knee)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -899,7 +902,7 @@ def auto(
             ],
         }
         return fallback
-    knee = criterion_knee(policy, validation, options)
+    knee = criterion_knee(policy, validation, options)  # one criterion for every round
     rounds = [choice_round(policy, train, np.arange(len(train)), anchor, validation, options,
                            seed, quiet, knee=knee)]
     while rounds[-1].name != "none" and len(rounds) < options.rounds:
