@@ -401,8 +401,9 @@ def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
         train, ref, _ = make_sets(n_train=300, n_ref=120, bad_frac=bad_frac, seed=5)
         write_demoset(train, tmp_path / f"{name}.csv")
         write_demoset(ref, tmp_path / f"{name}_ref.csv")
+    # By the squared criterion nothing earns removal on this clean set (the log one removes 3).
     nothing = run("clean", tmp_path / "clean.csv", tmp_path / "clean_ref.csv", "--policy",
-                  "linear", "--seed", "1", "--out", tmp_path / "out.csv")
+                  "linear", "--seed", "1", "--criterion", "squared", "--out", tmp_path / "out.csv")
     assert nothing.exit_code == 0, nothing.output
     assert "auto: chose to remove nothing (rows ranked by cv-residual) on 60 held-out" in (
         nothing.output)
@@ -413,5 +414,9 @@ def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     assert some.exit_code == 0, some.output
     chose = next(line for line in some.output.splitlines() if line.startswith("auto: chose"))
     detector = chose.split()[2]
-    assert detector != "to" and f"{detector} scores: negative proportion" in some.output
+    # After several rounds the scores are the last removing round's detector's, and it is named.
+    ranked = [line.split("ranked by ")[1].split(",")[0] for line in some.output.splitlines()
+              if " rows removed in all; the rest are ranked by " in line]
+    scoring = ranked[0] if ranked else detector
+    assert detector != "to" and f"{scoring} scores: negative proportion" in some.output
     assert "  validation loss, mean log(1 + L / " in some.output
