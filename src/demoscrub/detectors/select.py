@@ -43,15 +43,15 @@ nothing fitted to any benchmark:
    proposes a set to remove. Each distinct proposal gets a policy re-fitted without it (warm
    started from theta_hat, the same ridge penalty, ``refit_max_iter`` L-BFGS iterations), scored
    on the validation part by the mean of log(1 + L / c) over its rows, L a row's mean squared
-   action error and c theta_hat's median L there (the first round's for every round;
-   :data:`CRITERIA`; the mean of L itself
-   through session 14). A policy is judged by how many states it gets right; under the mean of
-   L a few validation rows it gets far wrong whatever is removed outweighed many it gets a
-   little more right, and on the benchmark's small sets the log criterion recovered more of
-   the PCR gap (``sessions`` 0.37 -> 0.50, ``mocap`` 0.71 -> 0.83 over every kind and share;
-   benchmarks/README.md, session 15). The re-fits are paused after :data:`RACE_ITER`
-   iterations: one then more than :data:`RACE_BOUND` standard errors behind the best proposal
-   stops there, out of the choice; the others go on as if never paused (:func:`refit_proposals`).
+   action error and c the first round's theta_hat's median L there, kept for every round
+   (:data:`CRITERIA`; the mean of L itself through session 14). A policy is judged by how
+   many states it gets right; under the mean of L a few validation rows it gets far wrong
+   whatever is removed outweighed many it gets a little more right, and on the benchmark's
+   small sets the log criterion recovered more of the PCR gap (``sessions`` 0.37 -> 0.50,
+   ``mocap`` 0.71 -> 0.83 over every kind and share; benchmarks/README.md, session 15).
+   The re-fits are paused after :data:`RACE_ITER` iterations: one then more than
+   :data:`RACE_BOUND` standard errors behind the best proposal stops there, out of the
+   choice; the others go on as if never paused (:func:`refit_proposals`).
 4. The choice is the proposal that removes the fewest demonstrations among those whose validation
    loss is within one standard error (of the paired per-demonstration differences) of the best:
    removing a demonstration has to earn its place, so a teacher loses as little as the evidence
