@@ -552,8 +552,6 @@ def put_back_rows(
     the same model): a demonstration the policy derived without it gets right, at the teacher's
     own accuracy, did not mislead it. Boolean over ``mask``'s rows, in order."""
     rows = np.flatnonzero(mask)
-    if model is None or not len(rows):
-        return np.zeros(len(rows), dtype=bool)
     losses = criterion_losses(demonstration_losses(model, demos.states[rows],
                                                    demos.actions[rows], batch_size), knee)
     return losses <= np.quantile(validation_losses, quantile)
@@ -695,8 +693,8 @@ class Round:
     ``misfit_squared`` with its ``kinematic_scale`` and ``sides``' z and tolerance, the
     proposals whose re-fits ``stopped``
     early (:func:`refit_proposals`; their losses are those at the pause), ``temporal``'s
-    ``lag_shift``, the proposal first chosen and the one ``put_back`` made of it (None when no
-    row went back) and the criterion's ``knee``."""
+    ``lag_shift``, and the proposal first chosen with the one ``put_back`` made of it (None
+    when no row went back)."""
 
     rows: np.ndarray
     scores: dict
@@ -716,7 +714,6 @@ class Round:
     kinematic_scale: float = 1.0
     sides: tuple[np.ndarray, float] | None = None
     put_back: tuple[tuple, tuple] | None = None
-    knee: float | None = None
 
     @property
     def n_put_back(self) -> int:
@@ -838,7 +835,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     return Round(rows, dict(scores), proposals, masks, losses, models[chosen], chosen, name,
                  alpha, settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides,
-                 put_back, knee)
+                 put_back)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
