@@ -55,6 +55,8 @@ def main() -> None:
     parser.add_argument("--no-mixed", action="store_true", help="skip the mixture of all kinds")
     parser.add_argument("--csv", help="also write the table to this CSV file")
     parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
+    parser.add_argument("--per-view", action="store_true",
+                        help="one-image errors on single views, the shares counting rows")
     parser.add_argument("--mixed-only", action="store_true", help="only the mixture of --kinds")
     args = parser.parse_args()
     start = time.perf_counter()
@@ -70,6 +72,7 @@ def main() -> None:
         quiet=False,
         views=args.views,
         alone=not args.mixed_only,
+        per_view=args.per_view,
     )
     if args.csv:
         with atomic_path(args.csv) as tmp:

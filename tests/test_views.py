@@ -102,6 +102,46 @@ def test_an_image_error_is_in_one_view_and_a_moment_error_in_all(filmed):
     assert labels["misleading"].sum() == 3 * mirror.sum() + glitch.sum() + swap.sum()
 
 
+def test_errors_on_single_views_count_rows_and_leave_the_other_views_as_recorded():
+    """``per_view``: a share of the rows (not of the moments) is wrong, some moments in more than
+    one view, each wrong view another pose far from the truth while the moment's other views keep
+    the clean action; the shares stay nested."""
+    bench = generate_benchmark("sessions", small=True, seed=2, errors=("glitch", "swap"),
+                               views=4, per_view=True)
+    clean, n = bench.clean, len(bench.clean)
+    codes = by_moment(clean)
+    for share in (0.08, 0.32):
+        labels, demos = bench.labels[share], bench.corrupted[share]
+        bad = labels["misleading"].to_numpy() == 1
+        assert abs(bad.sum() - share * n) < 1
+        assert np.bincount(codes, weights=bad).max() >= 2
+        glitch, swap = (labels["kind"].to_numpy() == k for k in ("glitch", "swap"))
+        assert glitch.sum() > 0.4 * bad.sum() and swap.sum() > 0.4 * bad.sum()
+        changed = np.abs(demos.actions - clean.actions).max(axis=1) > 0
+        np.testing.assert_array_equal(changed, glitch)
+        assert (labels["angle_error"].to_numpy()[glitch] >= 1.0).all()
+        moved = np.abs(demos.states - clean.states).max(axis=1) > 0
+        np.testing.assert_array_equal(moved, swap)
+    small, large = (bench.labels[s]["misleading"].to_numpy() == 1 for s in (0.08, 0.32))
+    assert (large[small]).all()
+    np.testing.assert_array_equal(bench.corrupted[0.08].actions[small],
+                                  bench.corrupted[0.32].actions[small])
+
+
+def test_errors_on_single_views_need_views_and_one_image_kinds(tmp_path):
+    with pytest.raises(DemoscrubError, match="need several views"):
+        generate_benchmark("sessions", small=True, errors=("glitch",), per_view=True)
+    with pytest.raises(DemoscrubError, match="'mirror' is shared by every view"):
+        generate_benchmark("sessions", small=True, errors=("glitch", "mirror"), views=3,
+                           per_view=True)
+    out = tmp_path / "bench"
+    result = CliRunner().invoke(cli, ["benchmark", "nao-imitation", "--out", str(out),
+                                      "--regime", "sessions", "--small", "--errors", "lag",
+                                      "--views", "3", "--per-view", "-q"])
+    assert result.exit_code == 2 and "--per-view: error kind 'lag'" in result.output
+    assert len(result.output.strip().splitlines()) == 1 and not out.exists()
+
+
 def test_views_must_be_a_whole_number_in_range():
     for bad in (0, 2.5, 65):
         with pytest.raises(DemoscrubError, match="views must be a whole number"):

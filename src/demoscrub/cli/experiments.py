@@ -18,6 +18,7 @@ from demoscrub.experiments.generator import (
     ERROR_KINDS,
     REGIMES,
     check_errors,
+    check_per_view,
     generate_benchmark,
     write_benchmark,
 )
@@ -48,9 +49,13 @@ def benchmark() -> None:
 @click.option("--views", default=1, show_default=True, type=click.IntRange(1, MAX_VIEWS),
               help="Camera views of each moment, one row each sharing the recorded action; "
               "an error of one image is in one view only (docs/benchmark.md).")
+@click.option("--per-view", is_flag=True,
+              help="With --views: errors of one image (glitch, swap, snap) fall on single "
+              "views, the misleading shares count rows, and a moment can have several wrong "
+              "views.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
 def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: str,
-                  views: int, quiet: bool) -> None:
+                  views: int, per_view: bool, quiet: bool) -> None:
     """The behaviour-imitation task of the paper, simulated: keypoints of a performer -> 8 Nao arm
     angles; clean and 2-32 % misleading training sets, a teacher's reference and test sets."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -62,12 +67,17 @@ def nao_imitation(out_dir: Path, regime: str, small: bool, seed: int, errors: st
             check_errors(kinds, name)
     except DemoscrubError as exc:
         raise DemoscrubError(f"--errors: {exc}") from None
+    if per_view:
+        try:
+            check_per_view(kinds, views)
+        except DemoscrubError as exc:
+            raise DemoscrubError(f"--per-view: {exc}") from None
     benches = {}
     with progress_bar("nao-imitation", total=len(regimes), quiet=quiet) as bar:
         for name in regimes:
             bar.update(info=name)
             benches[name] = generate_benchmark(name, small=small, seed=seed, errors=kinds,
-                                               views=views)
+                                               views=views, per_view=per_view)
             bar.advance()
     # Every regime's folder or none: a failure in the second leaves no half of the first.
     with all_or_nothing() as staging:

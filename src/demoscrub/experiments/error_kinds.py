@@ -66,10 +66,12 @@ def study_rows(
     policy: str,
     bar,
     views: int = 1,
+    per_view: bool = False,
 ) -> list[dict]:
     """One row per share and detector for one regime and mixture of error kinds, each moment
-    seen by ``views`` cameras."""
-    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
+    seen by ``views`` cameras (with ``per_view`` one-image errors on single views)."""
+    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views,
+                               per_view=per_view)
     rows = []
     for share in shares:
         train = bench.corrupted[share]
@@ -101,6 +103,7 @@ def study_rows(
                 "errors": "+".join(errors) if len(errors) < len(ERROR_KINDS) else "all",
                 "share": share,
                 "views": views,
+                "per_view": per_view,
                 "policy": policy,
                 "detector": scores.diagnostics.get("chosen", name) if name == "auto" else name,
                 "auto": name == "auto",
@@ -143,11 +146,14 @@ def error_kind_table(
     quiet: bool = True,
     views: int = 1,
     alone: bool = True,
+    per_view: bool = False,
 ) -> pd.DataFrame:
     """The study's table (module docstring): one row per regime, mixture, share, policy and
     detector. Each kind is run alone, and with ``mixed`` all of a regime's kinds together;
     ``compared`` adds other policies, each with its detectors, on the same sets; every moment is
-    seen by ``views`` cameras; ``alone=False`` runs only the mixture."""
+    seen by ``views`` cameras (``per_view``: one-image errors on single views,
+    :func:`~demoscrub.experiments.generator.generate_benchmark`); ``alone=False`` runs only the
+    mixture."""
     blocks = [(policy, tuple(detectors)), *((p, tuple(d)) for p, d in (compared or {}).items())]
     jobs = []
     for regime in regimes:
@@ -163,6 +169,6 @@ def error_kind_table(
                 bar.update(info=f"{regime} {'+'.join(errors)} {name}")
                 rows += study_rows(
                     regime, errors, shares, names, small=small, seed=seed, policy=name, bar=bar,
-                    views=views,
+                    views=views, per_view=per_view,
                 )
     return pd.DataFrame(rows)

@@ -76,7 +76,7 @@ from demoscrub.experiments.performer import (
     sample_cameras,
     snap_keypoints,
 )
-from demoscrub.experiments.views import Views, check_views, film_views, shown
+from demoscrub.experiments.views import ONE_IMAGE_KINDS, Views, check_views, film_views, shown
 from demoscrub.nao.keypoints import swap_sides
 from demoscrub.nao.kinematics import mirror_angles
 from demoscrub.nao.limits import HARDWARE_LIMITS, JOINT_NAMES, clip_to
@@ -220,6 +220,7 @@ class NaoBenchmark:
     truth: np.ndarray = field(repr=False)
     errors: tuple[str, ...] = ("glitch",)
     views: int = 1
+    per_view: bool = False
 
 
 def kinesthetic_actions(
@@ -720,6 +721,7 @@ def generate_benchmark(
     seed: int = 0,
     errors: Sequence[str] = ("glitch",),
     views: int = 1,
+    per_view: bool = False,
 ) -> NaoBenchmark:
     """Generate the clean and corrupted training sets, the reference and the test set.
 
@@ -740,6 +742,10 @@ def generate_benchmark(
         misleading shares count moments, each of ``views`` rows; with more than one view every
         set has a ``frame`` column (the moment's position in its episode, or its motion-capture
         frame), and a one-image error is in one view only.
+    per_view
+        With several views and only one-image kinds (``glitch``, ``swap``, ``snap``): the errors
+        fall on views, not moments, so the misleading shares count rows and a moment can have
+        several wrong views (as multi-camera recordings whose single images err).
     """
     if regime not in REGIMES:
         raise DemoscrubError(f"unknown regime {regime!r}; expected one of {', '.join(REGIMES)}")
@@ -779,20 +785,26 @@ def generate_benchmark(
         filmed = {name: film_views(rec.true_angles, rec.body, rec.performer, views, views_rng)
                   for name, rec in (("train", train), ("ref", reference), ("test", test))}
     clean = _viewed_demoset("train", train, clean_actions, regime, filmed)
-    corruption = _corrupt(train, clean_actions, errors, round(max(MISLEADING_SHARES) * sizes.train),
+    target, target_clean = train, clean_actions  # what the errors fall on: moments or views
+    if per_view:
+        check_per_view(errors, views)
+        v = filmed["train"]
+        target, target_clean = _repeated(train, v, v.of(train.states)), clean_actions[v.moment]
+    n = len(target_clean)
+    corruption = _corrupt(target, target_clean, errors, round(max(MISLEADING_SHARES) * n),
                           misleading_rng)
     corrupted, labels = {}, {}
     for share in MISLEADING_SHARES:
-        taken = slice(corruption.prefix(round(share * sizes.train)))
+        taken = slice(corruption.prefix(round(share * n)))
         rows = corruption.rows[taken]
-        actions, states = clean_actions.copy(), train.states.copy()
+        actions, states = target_clean.copy(), target.states.copy()
         actions[rows], states[rows] = corruption.actions[taken], corruption.states[taken]
-        misleading = np.zeros(sizes.train, dtype=int)
+        misleading = np.zeros(n, dtype=int)
         misleading[rows] = 1
-        kind = np.full(sizes.train, "", dtype=object)
+        kind = np.full(n, "", dtype=object)
         kind[rows] = corruption.kind[taken]
-        truth, clean_states = train.true_angles, train.states
-        if filmed:
+        truth, clean_states = target.true_angles, target.states
+        if filmed and not per_view:
             v = filmed["train"]
             show = shown(v, kind)
             misleading = misleading[v.moment] * show
@@ -802,7 +814,7 @@ def generate_benchmark(
             truth, clean_states = train.true_angles[v.moment], v.of(train.states)
             corrupted[share] = _demoset("train", _repeated(train, v, states), actions, regime)
         else:
-            corrupted[share] = _demoset("train", replace(train, states=states), actions, regime)
+            corrupted[share] = _demoset("train", replace(target, states=states), actions, regime)
         labels[share] = pd.DataFrame({
             "id": corrupted[share].ids,
             "misleading": misleading,
@@ -830,7 +842,21 @@ def generate_benchmark(
         truth=train.true_angles[filmed["train"].moment] if filmed else train.true_angles,
         errors=errors,
         views=views,
+        per_view=per_view,
     )
+
+
+def check_per_view(errors: Sequence[str], views: int) -> None:
+    """Refuse errors on single views where a moment has one view, or of a kind the whole moment
+    shares."""
+    if views < 2:
+        raise DemoscrubError(f"errors on single views need several views of a moment, got {views}")
+    shared = [kind for kind in errors if kind not in ONE_IMAGE_KINDS]
+    if shared:
+        raise DemoscrubError(
+            f"error kind {shared[0]!r} is shared by every view of a moment; errors on single "
+            f"views are of the one-image kinds {', '.join(sorted(ONE_IMAGE_KINDS))}"
+        )
 
 
 def share_tag(share: float) -> str:
@@ -851,6 +877,7 @@ def benchmark_metadata(bench: NaoBenchmark) -> dict:
                               for s, frame in bench.labels.items()},
         "errors": list(bench.errors),
         "views": bench.views,
+        "per_view": bench.per_view,
         "misleading_counts_by_kind": {
             share_tag(s): {kind: int((frame["kind"] == kind).sum()) for kind in bench.errors}
             for s, frame in bench.labels.items()
@@ -909,7 +936,12 @@ MOCAP_README = """
 VIEWS_README = """
 - Views: every moment is seen by {views} cameras, one row each, consecutive and in random order;
   the rows of one moment share its `episode` and `frame` and the recorded action. An error of the
-  moment is in all its rows, an error of one image (glitch, swap, snap) in one row only."""
+  moment is in all its rows, an error of one image (glitch, swap, snap) in one row
+  only.{per_view}"""
+
+PER_VIEW_README = """ Here
+  the errors fall on single views: the misleading shares count rows, and a moment can have
+  several wrong views."""
 
 ERROR_DESCRIPTIONS = {
     "glitch": "single captures record another behaviour's pose (>= {min_distance} rad away)",
@@ -961,6 +993,7 @@ def write_benchmark(
             if bench.regime == "mocap" else
             ",\n  `frame` (the moment's position in its episode)" if bench.views > 1 else ""),
         motion=MOCAP_README if bench.regime == "mocap" else "",
-        views="" if bench.views == 1 else VIEWS_README.format(views=bench.views),
+        views="" if bench.views == 1 else VIEWS_README.format(
+            views=bench.views, per_view=PER_VIEW_README if bench.per_view else ""),
     ))
     return [*written, out_dir / "benchmark.json", out_dir / "README.md"]
