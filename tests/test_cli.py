@@ -124,6 +124,10 @@ def test_clean_removes_the_misleading_and_leaves_the_input_alone(files):
     assert removed["order"].tolist() == list(range(1, len(removed) + 1))
     assert removed["score"].is_monotonic_increasing
     assert np.isin(bad, removed["row"]).mean() > 0.8
+    rounds = summary["diagnostics"]["choice_rounds"]
+    assert removed["why"].value_counts().to_dict() == {
+        f"round {k}: {r['chosen']} at alpha {r['alpha']:g}": r["n_removed"]
+        for k, r in enumerate(rounds, start=1) if r["chosen"] != "none"}
     assert digest(d / "train.csv") == before
 
 
@@ -337,6 +341,7 @@ def test_sides_removes_the_swapped_rows_and_refuses_another_layout_in_one_line(t
                "--detector", "sides", "--alpha", "0.0", "--out", out, "--removed", log)
     assert done.exit_code == 0, done.output
     assert set(far) <= set(pd.read_csv(log)["row"])
+    assert (pd.read_csv(log)["why"] == "Algorithm 1 at alpha 0").all()
     train, ref, _ = make_sets(n_train=40, n_ref=20, bad_frac=0.1, seed=0)
     write_demoset(train, tmp_path / "other.csv")
     write_demoset(ref, tmp_path / "other_ref.csv")

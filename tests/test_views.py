@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
 from conftest import make_sets
 
+from demoscrub.cli.core import VERDICT_REASON
 from demoscrub.cli.main import cli
 from demoscrub.data.demoset import DemoSet
 from demoscrub.data.io import read_demoset, write_demoset
 from demoscrub.detectors.crossval import held_out_losses
 from demoscrub.detectors.residual import outlier_tolerance
 from demoscrub.detectors.select import (
+    CONTRADICTED_REASON,
     AutoOptions,
     alpha_removing_only,
     auto,
@@ -304,6 +308,12 @@ def test_auto_removes_every_view_the_others_contradict_whatever_it_chooses():
     assert d["n_contradicted"] == 9
     assert not outcome.kept_rows[wrong].any()
     assert (outcome.scores.score[wrong] < outcome.scores.score[~wrong].min()).all()
+    # Each removed row says why: the views, or the round that chose it; a kept row says nothing.
+    reasons = outcome.scores.reasons
+    assert (reasons[wrong] == CONTRADICTED_REASON).all()
+    assert (reasons[outcome.kept_rows] == "").all()
+    removed_by_rounds = (~outcome.kept_rows & ~wrong).sum()
+    assert sum(str(r).startswith("round ") for r in reasons) == removed_by_rounds
     # Grouped by episode, one wrong view does not take its episode: nothing is settled.
     policy, _ = fit_policy(viewed, "linear")
     grouped = auto(policy, viewed, ref, AutoOptions(group_by="episode"))
@@ -325,3 +335,38 @@ def test_clean_says_how_many_rows_the_views_contradict_and_removes_them(tmp_path
             in done.output)
     kept = read_demoset(out)
     assert len(kept) <= 355 and not set(viewed.ids[wrong]) & set(kept.ids)
+
+
+def test_the_removal_log_says_why_each_row_goes_and_a_verdict_overrides(tmp_path):
+    """`why`: the views for the rows they contradict, the round's choice for the others; a row
+    the teacher's verdict removes says so."""
+    viewed, ref, wrong = multi_view_sets(wrong_views=5, seed=8)
+    write_demoset(viewed, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    kept_row = "r1" if not wrong[1] else "r2"
+    (tmp_path / "verdicts.json").write_text(json.dumps({
+        "format": "demoscrub-review-decisions", "version": 1, "unit": "demonstration",
+        "decisions": [{"id": kept_row, "decision": "remove", "time": "2026-12-25T00:00:00Z",
+                       "score": 0.0}]}))
+    for verdicts in (False, True):
+        log = tmp_path / f"removed{int(verdicts)}.csv"
+        args = ["clean", str(tmp_path / "train.csv"), str(tmp_path / "ref.csv"), "--policy",
+                "linear", "--out", str(tmp_path / f"kept{int(verdicts)}.csv"), "--removed",
+                str(log), "-q", "--json"]
+        if verdicts:
+            args += ["--decisions", str(tmp_path / "verdicts.json")]
+        done = CliRunner().invoke(cli, args)
+        assert done.exit_code == 0, done.output
+        removed = pd.read_csv(log)
+        why = dict(zip(removed["id"], removed["why"], strict=True))
+        assert all(why[i] == CONTRADICTED_REASON for i in viewed.ids[wrong])
+        rounds = json.loads(done.output)["diagnostics"]["choice_rounds"]
+        counts = removed["why"].value_counts().to_dict()
+        if verdicts:
+            assert why[kept_row] == VERDICT_REASON and counts.pop(VERDICT_REASON) == 1
+        assert counts.pop(CONTRADICTED_REASON) == 5
+        # Round 1's choice counts the contradicted rows it removes first.
+        expected = {f"round {k}: {r['chosen']} at alpha {r['alpha']:g}":
+                    r["n_removed"] - (5 if k == 1 else 0)
+                    for k, r in enumerate(rounds, start=1) if r["chosen"] != "none"}
+        assert counts == {k: n for k, n in expected.items() if n}

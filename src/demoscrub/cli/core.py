@@ -792,7 +792,7 @@ def clean(
 
     with all_or_nothing() as staging:
         if removed_path:
-            _write_frame(removal_log(data, outcome), staging.file(removed_path))
+            _write_frame(removal_log(data, outcome, decisions), staging.file(removed_path))
         if episodes_csv or figure_path:
             table = episode_table(data.episodes, outcome.scores.score, ~outcome.kept_rows)
             if episodes_csv:
@@ -946,9 +946,35 @@ def _round_lines(d: dict) -> list[str]:
     return lines
 
 
-def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
-    """One line per removed demonstration, in removal order (episodes: every row of each)."""
+#: Why a row the teacher's verdict removes is removed.
+VERDICT_REASON = "the teacher's verdict"
+
+
+def removal_why(data: DemoSet, outcome, decisions=None) -> np.ndarray:
+    """Per row [N], why the handling removes it: the teacher's verdict, else ``auto``'s round
+    and choice (:func:`~demoscrub.detectors.select.removal_reasons`), else the strategy."""
+    from demoscrub.pipeline import item_keys
+
     h = outcome.handling
+    rule = f"Algorithm 1 at alpha {outcome.alpha:g}" if h.strategy == "algorithm1" else h.strategy
+    reasons = outcome.scores.reasons
+    why = np.full(len(data), rule, dtype=object)
+    if reasons is not None:
+        why = np.where(reasons != "", reasons, why)
+    if decisions is not None:
+        labels = outcome.group_labels
+        unit = "demonstration" if labels is None else "episode"
+        _, remove = decisions.masks(item_keys(data, labels), unit)
+        forced = remove if labels is None else np.isin(data.labels("episode"), labels[remove])
+        why[forced] = VERDICT_REASON
+    return why
+
+
+def removal_log(data: DemoSet, outcome, decisions=None) -> pd.DataFrame:
+    """One line per removed demonstration, in removal order (episodes: every row of each), with
+    why it is removed (:func:`removal_why`)."""
+    h = outcome.handling
+    why = removal_why(data, outcome, decisions)
     if outcome.group_labels is None:
         rows = h.removed
         frame = {"order": np.arange(1, len(rows) + 1), "row": rows}
@@ -957,6 +983,7 @@ def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
         if data.episodes is not None:
             frame["episode"] = data.episodes[rows]
         frame["score"] = outcome.scores.score[rows]
+        frame["why"] = why[rows]
         return pd.DataFrame(frame)
     episodes = data.labels("episode")
     parts = []
@@ -968,11 +995,12 @@ def removal_log(data: DemoSet, outcome) -> pd.DataFrame:
             "row": rows,
             "episode_score": outcome.group_scores[g],
             "score": outcome.scores.score[rows],
+            "why": why[rows],
         }
         if data.ids is not None:
             part["id"] = data.ids[rows]
         parts.append(pd.DataFrame(part))
-    columns = ["order", "episode", "row", "id", "episode_score", "score"]
+    columns = ["order", "episode", "row", "id", "episode_score", "score", "why"]
     if not parts:
         return pd.DataFrame(columns=[c for c in columns if c != "id" or data.ids is not None])
     return pd.concat(parts, ignore_index=True)

@@ -18,11 +18,13 @@ class Scores:
     """Signed scores of the training demonstrations: positive helpful, negative bad.
 
     With the ``paper`` detector the score is the influence I_n of eq. 11; the other detectors'
-    scores keep its sign convention, so Algorithm 1, r and alpha apply unchanged.
+    scores keep its sign convention, so Algorithm 1, r and alpha apply unchanged. ``reasons``
+    (``auto`` only) says per row why its choice removes it (``""`` where it keeps the row).
     """
 
     score: np.ndarray
     diagnostics: dict = field(default_factory=dict)
+    reasons: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def negative(self) -> np.ndarray:

@@ -862,6 +862,22 @@ def _removal_order(done: Round) -> np.ndarray:
     return done.rows[local[np.argsort(values, kind="stable")]]
 
 
+#: Why a row the views contradict is removed.
+CONTRADICTED_REASON = "the other camera views of its moment record another action"
+
+
+def removal_reasons(rounds: list[Round], n: int) -> np.ndarray:
+    """Per row of the training set [n]: the round, detector and alpha whose choice removed it,
+    :data:`CONTRADICTED_REASON` for a row its moment's views contradict, ``""`` if kept."""
+    reasons = np.full(n, "", dtype=object)
+    for number, done in enumerate(rounds, start=1):
+        if done.name != "none":
+            reasons[done.removed] = f"round {number}: {done.name} at alpha {done.alpha:g}"
+        if done.settled is not None:
+            reasons[done.rows[done.settled]] = CONTRADICTED_REASON
+    return reasons
+
+
 def auto(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -871,7 +887,8 @@ def auto(
     seed: int = 0,
     quiet: bool = True,
 ) -> Scores:
-    """The chosen candidate's scores; ``diagnostics["chosen"]`` names it (``"none"`` when removing
+    """The chosen candidate's scores, with every removed row's reason
+    (:func:`removal_reasons`); ``diagnostics["chosen"]`` names it (``"none"`` when removing
     nothing is chosen, and the rows are then ranked by :data:`RANKING_WHEN_NONE`, named by
     ``diagnostics["scored_by"]``), ``diagnostics["alpha"]`` is the chosen alpha and
     ``diagnostics["candidates"]`` every proposal's validation loss (module docstring). While a
@@ -959,4 +976,4 @@ def auto(
         "n_negative": int((score < 0).sum()),
         "seconds": {"total": time.perf_counter() - start},
     }
-    return Scores(score, diagnostics)
+    return Scores(score, diagnostics, removal_reasons(rounds, len(train)))
