@@ -84,6 +84,11 @@ def test_influence_says_what_auto_chose_as_clean_does(files):
                 if line.startswith(("auto: chose", "  validation loss"))]
 
     assert len(choice(scored.output)) == 2 and choice(scored.output) == choice(cleaned.output)
+    # The scores say why auto's choice removes a row, and clean removes exactly those rows.
+    why = pd.read_csv(d / "scores.csv", keep_default_na=False)["why"]
+    kept = read_demoset(d / "kept.csv")
+    assert (why != "").sum() == 200 - len(kept) > 0
+    assert set(kept.ids) == set(pd.read_csv(d / "train.csv")["id"][why == ""])
 
 
 def test_influence_options_are_refused_with_a_detector_that_ignores_them(files):

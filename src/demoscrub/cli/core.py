@@ -528,7 +528,7 @@ def influence(
     if rank != 0:
         return
     with all_or_nothing() as staging:
-        _write_frame(score_frame(data, result.score), staging.file(out))
+        _write_frame(score_frame(data, result.score, result.reasons), staging.file(out))
         if episodes_csv:
             _write_episode_table(
                 data, result.score, np.zeros(len(data), bool), staging.file(episodes_csv)
@@ -581,8 +581,10 @@ def _write_episode_table(data: DemoSet, scores: np.ndarray, removed: np.ndarray,
     _write_frame(episode_table(data.episodes, scores, removed), path)
 
 
-def score_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
-    """One line per training demonstration: row, id, episode, score, negative."""
+def score_frame(data: DemoSet, scores: np.ndarray,
+                reasons: np.ndarray | None = None) -> pd.DataFrame:
+    """One line per training demonstration: row, id, episode, score, negative, and with
+    ``auto``'s ``reasons`` why its choice removes the row (empty where it keeps it)."""
     columns: dict[str, np.ndarray] = {"row": np.arange(len(data))}
     if data.ids is not None:
         columns["id"] = data.ids
@@ -590,6 +592,8 @@ def score_frame(data: DemoSet, scores: np.ndarray) -> pd.DataFrame:
         columns["episode"] = data.episodes
     columns["score"] = scores
     columns["negative"] = scores < 0
+    if reasons is not None:
+        columns["why"] = reasons
     return pd.DataFrame(columns)
 
 
