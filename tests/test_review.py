@@ -3,6 +3,7 @@ under a teacher's verdicts, the ranking, the pictures and the server's refusals.
 
 from __future__ import annotations
 
+import io
 import json
 import signal
 import subprocess
@@ -25,7 +26,7 @@ from demoscrub.handling import algorithm1, algorithm1_with_verdicts, negative_pr
 from demoscrub.nao.kinematics import forward_kinematics
 from demoscrub.nao.limits import JOINT_NAMES
 from demoscrub.pipeline import clean, handle_scores
-from demoscrub.review.items import rank_items, scores_from_table
+from demoscrub.review.items import rank_items, reasons_from_table, scores_from_table
 from demoscrub.review.pictures import Pictures, layout_of, nearest, standardised
 
 
@@ -174,6 +175,26 @@ def test_rank_by_episode_sums_the_frames():
     assert first.score == pytest.approx(scores[:5].sum())
     assert review.unit == "episode"
     assert review.flagged_rows.tolist() == (scores < 0).tolist()
+
+
+def test_each_item_says_why_auto_removes_it_an_episode_each_reason_once():
+    train, _, _ = make_sets(n_train=50, seed=6)
+    scores = np.arange(50, dtype=float) - 40.0
+    reasons = np.full(50, "", dtype=object)
+    reasons[[0, 2]] = "round 1: cv-residual at alpha 0.05"
+    reasons[[1, 7]] = "round 2: jitter at alpha 0.1"
+    rows = {i.key: i.why for i in rank_items(train, scores, reasons=reasons).items}
+    assert rows["t0"] == reasons[0] and rows["t7"] == reasons[7] and rows["t3"] == ""
+    episodes = {i.key: i.why for i in
+                rank_items(train, scores, group_by="episode", reasons=reasons).items}
+    assert episodes["0"] == f"{reasons[0]}; {reasons[1]}"
+    assert episodes["1"] == reasons[7] and episodes["2"] == ""
+    assert all(i.why == "" for i in rank_items(train, scores).items)
+    # A table written by influence: empty cells read back as kept rows, no column as no reasons.
+    written = pd.read_csv(io.StringIO(
+        "row,score,why\n0,-1.0,round 1: paper at alpha 0.1\n1,2.0,\n"))
+    assert reasons_from_table(written).tolist() == ["round 1: paper at alpha 0.1", ""]
+    assert reasons_from_table(written.drop(columns="why")) is None
 
 
 def test_scores_from_another_set_are_refused():

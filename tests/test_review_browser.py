@@ -163,6 +163,15 @@ def test_the_most_negative_demonstration_is_first_and_its_picture_loads(start, p
     assert page.text_content("#progress").split() == ["0", "of", "120", "reviewed"]
 
 
+def test_with_auto_the_detail_says_why_its_choice_removes_the_demonstration(start, page,
+                                                                          tmp_path):
+    server = start(tmp_path / "decisions.json", "--detector", "auto")
+    open_review(page, server.url)
+    facts = page.text_content("#detail-facts")
+    assert "why: round 1: " in facts and " at alpha " in facts
+    assert not page.errors
+
+
 def test_an_id_holding_a_script_tag_is_shown_as_text(start, page, tmp_path):
     server = start(tmp_path / "decisions.json")
     open_review(page, server.url)

@@ -167,7 +167,7 @@ def review(
         require_rerun()
     from demoscrub.pipeline import PAPER_ALPHA, default_grouping
     from demoscrub.pipeline import clean as run_clean
-    from demoscrub.review.items import rank_items, scores_from_table
+    from demoscrub.review.items import rank_items, reasons_from_table, scores_from_table
     from demoscrub.review.pictures import Pictures
     from demoscrub.review.session import DecisionStore, ReviewSession
 
@@ -198,6 +198,7 @@ def review(
         except (OSError, ValueError) as exc:
             raise DemoscrubError(f"{scores_path}: cannot read the scores ({exc})") from exc
         scores = scores_from_table(table, data, scores_path)
+        reasons = reasons_from_table(table)
         alpha = PAPER_ALPHA if alpha is None else alpha
         scored_by = f"the scores of {scores_path}"
         policy = (
@@ -213,9 +214,10 @@ def review(
             aggregate=aggregate, seed=seed, quiet=quiet, detector_options=options,
         )
         scores, alpha = outcome.scores.score, outcome.alpha
+        reasons = outcome.scores.reasons
         scored_by = outcome.scores.diagnostics.get("scored_by", detector)
     ranked = rank_items(data, scores, alpha=alpha, group_by=grouping, aggregate=aggregate,
-                        detector=scored_by)
+                        detector=scored_by, reasons=reasons)
     predicted = None if policy is None else policy.predict(data.states)
     if rerun_path is not None:
         from demoscrub.review.rerun import export

@@ -22,6 +22,7 @@ class ReviewItem:
     rows: np.ndarray
     proposed: bool
     episode: str | None = None
+    why: str = ""
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,12 @@ def rank_items(
     group_by: str | None = None,
     aggregate: str = "sum",
     detector: str = "",
+    reasons: np.ndarray | None = None,
 ) -> ReviewSet:
     """Rank ``train``'s demonstrations (or, with ``group_by="episode"``, its episodes) by score,
-    most negative first (ties in data order), and mark what Algorithm 1 at ``alpha`` removes."""
+    most negative first (ties in data order), and mark what Algorithm 1 at ``alpha`` removes;
+    with per-row ``reasons`` (``auto``'s, ``""`` for a kept row) each item says why (an
+    episode: its rows' reasons, each once, in row order)."""
     scores = np.asarray(scores, dtype=np.float64)
     handling, kept_rows, labels, group_scores = handle_scores(
         train, scores, alpha=alpha, group_by=group_by, aggregate=aggregate
@@ -81,14 +85,26 @@ def rank_items(
         episode_of = [str(k) for k in keys]
         flagged = scores < 0
         unit = "episode"
+    why = [""] * len(rows) if reasons is None else [
+        "; ".join(dict.fromkeys(str(r) for r in np.asarray(reasons)[part] if r)) for part in rows
+    ]
     order = np.argsort(item_scores, kind="stable")
     items = tuple(
-        ReviewItem(str(keys[i]), float(item_scores[i]), rows[i], bool(proposed[i]), episode_of[i])
+        ReviewItem(str(keys[i]), float(item_scores[i]), rows[i], bool(proposed[i]), episode_of[i],
+                   why[i])
         for i in order
     )
     return ReviewSet(
         items, unit, detector, float(alpha), handling.r_before, handling.r_after, scores, flagged
     )
+
+
+def reasons_from_table(table: pd.DataFrame) -> np.ndarray | None:
+    """The ``why`` column of a table written by ``influence`` with ``auto`` (None without it),
+    empty where a row is kept."""
+    if "why" not in table.columns:
+        return None
+    return table["why"].fillna("").astype(str).to_numpy(dtype=object)
 
 
 def scores_from_table(table: pd.DataFrame, train: DemoSet, source: str) -> np.ndarray:

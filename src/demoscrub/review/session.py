@@ -90,6 +90,7 @@ class ReviewSession:
             "id": item.key,
             "score": item.score,
             "proposed": item.proposed,
+            "why": item.why,
             "episode": item.episode,
             "rows": len(item.rows),
             "row": row,

@@ -34,6 +34,7 @@
     if (d.episode !== null && d.rows === 1) parts.push(`episode ${d.episode}`);
     if (d.rows > 1) parts.push(`${d.rows} frames`);
     if (d.proposed) parts.push("Algorithm 1 removes it");
+    if (d.why) parts.push(`why: ${d.why}`);
     parts.push(verdict === "" ? "pending" : verdict === "keep" ? "kept" : "removed");
     $("detail-facts").textContent = parts.join(" · ");
     $("detail-facts").className = verdict ? `verdict-${verdict}` : "";
