@@ -109,4 +109,4 @@ def test_autos_sides_candidate_is_the_detector_on_the_whole_reference(poses):
     flagged = scores["sides+cv"] < 0
     np.testing.assert_array_equal(flagged, (alone.score < 0) | (scores["cv-residual"] < 0))
     assert flagged[:5][asymmetric(poses[:5])].all()
-    assert not {"sides", "sides+cv"} & set(AutoOptions().candidates)  # asked for
+    assert {"sides", "sides+cv"} <= set(AutoOptions().candidates)  # defaults since session 16

@@ -11,7 +11,7 @@ nothing fitted to any benchmark:
    (:mod:`demoscrub.detectors.pooled`), and for the Nao imitation layout the policy-free
    ``kinematic`` consistency of key joints and angles (:mod:`demoscrub.detectors.kinematic`)
    and ``kinematic+cv``, the smaller of it and ``cv-residual``, each as a share of its tolerance,
-   and on request ``sides``, rows that fit better with left and right exchanged
+   and ``sides``, rows that fit better with left and right exchanged
    (:mod:`demoscrub.detectors.sides`), and ``sides+cv`` likewise;
    with episodes of several frames the lag detector ``temporal``
    (:mod:`demoscrub.detectors.temporal`, its zero point set by the teacher's frames of the
@@ -120,9 +120,15 @@ from demoscrub.progress import progress_bar
 
 DEFAULT_CANDIDATES = (
     "residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined", "kinematic",
-    "kinematic+cv", "temporal", "temporal+cv", "jitter", "jitter+cv", "views", "views+cv",
-    "cv-moment",
+    "kinematic+cv", "sides", "sides+cv", "temporal", "temporal+cv", "jitter", "jitter+cv",
+    "views", "views+cv", "cv-moment",
 )
+#: ``sides`` and ``sides+cv`` joined the defaults in session 16: with the log criterion they
+#: raised the PCR gap recovered over every kind and share of the small sets (``sessions`` 0.50
+#: -> 0.54, ``mocap`` 0.83 -> 0.92, ``iid`` 0.735 -> 0.823), left clean sets as they were, and on
+#: left/right swaps in single views of 23 (``per_view``) took recall from 0.13 to 0.48-0.64 at
+#: precision 0.73-0.95; the price is a third more re-fits where the Nao layout applies and the
+#: precision at 8 % on ``sessions`` (0.728 -> 0.674; benchmarks/README.md, session 16).
 #: Every candidate ``auto`` can weigh. The forest's two only when asked for: with ``cv-forest``
 #: among the defaults, `auto` removed 223 of 720 rows where 145 were misleading (precision 0.43,
 #: against 167 and 0.53 without it) and 18 % of clean sets (12 % without) on the benchmark's
@@ -130,11 +136,7 @@ DEFAULT_CANDIDATES = (
 #: recordings' do; ``cv-forest+cv`` (the smaller share of the forest's and the policy's
 #: tolerance) removed up to 72 of 720 rows from clean ``sessions`` sets (benchmarks/README.md,
 #: "How auto chooses").
-#: ``sides`` and ``sides+cv`` likewise: among the defaults they changed 5 of 36 of the
-#: benchmark's small sets' choices, none of the swap or mirror sets they rank best (the teacher's
-#: held-out loss did not gain from removing those), for 15-27 % more re-fits and, at the paper's
-#: size, 8 s more of kinematic fits (benchmarks/README.md, session 14).
-CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv", "sides", "sides+cv")
+CANDIDATES = (*DEFAULT_CANDIDATES, "cv-forest", "cv-forest+cv")
 #: The candidates whose zero point is a residual loss tolerance, which the teacher's tail widens.
 WIDENED = (
     "residual", "refit-residual", "cv-residual", "cv-combined", "kinematic+cv", "sides+cv",
