@@ -103,7 +103,6 @@ def study_rows(
                 "errors": "+".join(errors) if len(errors) < len(ERROR_KINDS) else "all",
                 "share": share,
                 "views": views,
-                "per_view": per_view,
                 "policy": policy,
                 "detector": scores.diagnostics.get("chosen", name) if name == "auto" else name,
                 "auto": name == "auto",
