@@ -14,6 +14,11 @@ PCR of its warm-started re-fit; then what each choice rule picks from the same p
   it: remove nothing);
 - ``best``: the lowest validation loss.
 
+Every re-fit is judged by `auto`'s default criterion (the mean of log(1 + L / c)), on the
+validation half of the reference set as `auto` judges (``--judges half``), or on the whole set
+(``whole``: the anchor half too, whose rows set the candidates' tolerances; neither half is ever
+trained on); with both, every rule is applied to each, the second's rules named ``whole ...``.
+
 Every rule is applied to the proposals of each candidate set of ``--subsets`` (``default``: the
 default candidates; ``with-cv-forest``: and the forest's ``cv-forest``, a default in session 8;
 ``all``: and ``cv-forest+cv``; ``no-jitter``: the defaults without ``jitter`` and ``jitter+cv``,
@@ -49,6 +54,7 @@ from demoscrub.detectors.select import (
     choose_confirmed,
     choose_gated,
     choose_tiered,
+    criterion_losses,
     propose,
     split_reference,
     standard_error,
@@ -99,19 +105,36 @@ def picks_of(losses, removed, clusters, seed=0, proposals=None):
     }
 
 
-def refit_pcr(base: TrainedPolicy, train, keep, validation, test, options, l2):
-    """(validation losses, test PCR) of a warm-started re-fit on the rows ``keep``."""
+def refit_pcr(base: TrainedPolicy, train, keep, judged, test, options, l2):
+    """(the losses of every set of ``judged``, test PCR) of a warm-started re-fit on the rows
+    ``keep``."""
     module, _ = refit_model(base.module, train.states[keep], train.actions[keep], l2=l2,
                             max_iter=options.refit_max_iter)
     policy = TrainedPolicy(module, base.state_names, base.action_names, base.limiting_filter)
-    losses = demonstration_losses(module, validation.states, validation.actions,
-                                  options.batch_size)
+    losses = {name: demonstration_losses(module, demos.states, demos.actions, options.batch_size)
+              for name, demos in judged.items()}
     return losses, pcr(policy.predict(test.states), test.actions)
+
+
+def judged_sets(reference, options, seed):
+    """(anchor, {``half``: the validation part, ``whole``: the whole reference set}): ``half``
+    judges as `auto` does; ``whole`` also judges on the anchor, whose rows set the candidates'
+    tolerances but, like the validation part's, were never trained on."""
+    anchor, validation = split_reference(reference, options.validation_share, seed)
+    return anchor, {"half": validation, "whole": reference}
+
+
+def criterion(losses, base_losses, criterion_name):
+    """Each row's share of the criterion (``select.criterion_losses``), the knee from the
+    losses of theta_hat, ``base_losses``."""
+    if criterion_name == "squared":
+        return losses
+    return criterion_losses(losses, max(float(np.median(base_losses)), np.finfo(float).tiny))
 
 
 def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
               retrain=False, subsets=("default",), views=1, small=True, alphas=None,
-              tolerance="teacher"):
+              tolerance="teacher", judges=("half",)):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
     bench = bench or generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
@@ -125,7 +148,8 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
                           **({} if alphas is None else {"alphas": tuple(alphas)}))
     start = time.perf_counter()
     base, _ = fit_policy(train, policy_name, seed=seed, **derivation_for(False))
-    anchor, validation = split_reference(bench.reference, options.validation_share, seed)
+    anchor, judged = judged_sets(bench.reference, options, seed)
+    validation = judged["half"]
     scores = candidate_scores(base, train, anchor, options, seed, quiet=True,
                               validation=validation if tolerance != "gaussian" else None)
     if scores.contradicted is not None:
@@ -138,11 +162,17 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
         scores |= {f"{name}{GAUSSIAN}": plain[name] for name in WITH_GAUSSIAN if name in plain}
     proposals, masks = propose(scores, options.alphas, None, len(train))
     l2 = policy_l2(base)
-    losses, pcrs = {}, {}
+    raw, pcrs = {}, {}
     for key, mask in masks.items():
-        losses[key], pcrs[key] = refit_pcr(base, train, ~mask, validation, bench.test, options, l2)
-    _, oracle = refit_pcr(base, train, ~misleading, validation, bench.test, options, l2)
-    clusters = validation_clusters(validation)
+        raw[key], pcrs[key] = refit_pcr(base, train, ~mask, judged, bench.test, options, l2)
+    _, oracle = refit_pcr(base, train, ~misleading, judged, bench.test, options, l2)
+    base_losses = {name: demonstration_losses(base.module, demos.states, demos.actions,
+                                              options.batch_size)
+                   for name, demos in judged.items()}
+    by_judge = {name: {key: criterion(raw[key][name], base_losses[name], options.criterion)
+                       for key in masks} for name in judges}
+    clustered = {name: validation_clusters(judged[name]) for name in judges}
+    losses, clusters = by_judge[judges[0]], clustered[judges[0]]
     none = losses[()]
     label = {"regime": regime, "errors": "+".join(errors) if share else "clean",
              "share": share, "seed": seed, "n_train": len(train),
@@ -167,9 +197,11 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     picks = {}
     for subset in subsets:
         keys = restricted(proposals, SUBSETS[subset])
-        chosen_by = picks_of({k: losses[k] for k in keys}, removed, clusters, seed,
-                             {k: proposals[k] for k in keys})
-        picks |= {(subset, rule): key for rule, key in chosen_by.items()}
+        for judge in judges:
+            chosen_by = picks_of({k: by_judge[judge][k] for k in keys}, removed,
+                                 clustered[judge], seed, {k: proposals[k] for k in keys})
+            prefix = "" if judge == judges[0] else f"{judge} "
+            picks |= {(subset, prefix + rule): key for rule, key in chosen_by.items()}
     derived = {}
 
     def rederived(mask):
@@ -235,8 +267,11 @@ def main() -> None:
     parser.add_argument("--tolerance", choices=("teacher", "gaussian", "both"), default="teacher",
                         help="the residual candidates' loss tolerance: widened to the tail of the "
                         "teacher's held-out losses (auto's default) or the chi-square rule alone")
+    parser.add_argument("--judges", nargs="+", choices=("half", "whole"), default=["half"],
+                        help="what judges the re-fits: the validation half of the reference set "
+                        "(auto's), the whole set; the first is also the per-proposal rows'")
     args = parser.parse_args()
-    extra = {"refit_iter": args.refit_iter, "retrain": args.retrain,
+    extra = {"refit_iter": args.refit_iter, "retrain": args.retrain, "judges": tuple(args.judges),
              "subsets": tuple(args.subsets), "views": args.views, "small": not args.full,
              "alphas": args.alphas, "tolerance": args.tolerance}
     start = time.perf_counter()

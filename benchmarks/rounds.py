@@ -57,7 +57,7 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
               kinematic_rules=False, without_sides=False, sides_only=False,
-              criteria=False, put_back=None, base_options=None) -> list[dict]:
+              criteria=False, put_back=None, base_options=None, gain_bounds=None) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -70,7 +70,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     ``sides``, ``sides+cv`` (``sides_only``: the latter alone); ``criteria``: `auto`
     (``most_rounds``) judging the re-fits by the squared validation criterion against the log
     one, and the log one with ``sides``, ``sides+cv`` among the candidates; ``put_back`` (a
-    list of quantiles): `auto` with ``base_options`` putting back at each."""
+    list of quantiles): `auto` with ``base_options`` putting back at each; ``gain_bounds`` (a
+    list, None for the one-standard-error rule alone): `auto` with ``base_options`` and each
+    first-round gain bound."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
     if share:
         train = bench.corrupted[share]
@@ -120,6 +122,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     if put_back:
         variants = [(f"put back {q:g}", replace(base_options, put_back=q), base)
                     for q in put_back]
+    if gain_bounds:
+        variants = [("one-se" if b is None else f"gain bound {b:g}",
+                     replace(base_options, gain_bound=b), base) for b in gain_bounds]
     rows = []
     for variant, options, policy in variants:
         row = {"regime": regime, "errors": name if share else "clean", "share": share,
@@ -171,6 +176,9 @@ def main() -> None:
                         help="with --put-back: the validation criterion")
     parser.add_argument("--with-sides", action="store_true",
                         help="with --put-back: sides and sides+cv among the candidates")
+    parser.add_argument("--gain-bounds", nargs="+",
+                        help="auto (--rounds, --criterion) with each first-round gain bound in "
+                        "standard errors ('none': the one-standard-error rule alone)")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     base_options = AutoOptions(rounds=args.rounds, criterion=args.criterion)
@@ -195,7 +203,9 @@ def main() -> None:
                               kinematic_rules=args.kinematic_rules,
                               without_sides=args.sides, sides_only=args.sides_only,
                               criteria=args.criteria, put_back=args.put_back,
-                              base_options=base_options)
+                              base_options=base_options,
+                              gain_bounds=None if not args.gain_bounds else [
+                                  None if b == "none" else float(b) for b in args.gain_bounds])
     table = pd.DataFrame(rows)
     for column in ("precision", "recall", "gap_recovered"):
         table[column] = pd.to_numeric(table[column])

@@ -14,6 +14,7 @@ from conftest import make_sets
 from demoscrub.cli.main import cli
 from demoscrub.data.io import write_demoset
 from demoscrub.detectors.select import AutoOptions, auto, removal, removed_first
+from demoscrub.errors import DemoscrubError
 from demoscrub.handling import algorithm1
 from demoscrub.pipeline import fit_policy
 from demoscrub.policies.fit import policy_l2, refit_model
@@ -99,6 +100,23 @@ def test_a_first_round_that_removes_nothing_costs_no_second():
     d = auto(policy, train, ref, AutoOptions(criterion="squared"), seed=1).diagnostics
     rounds = d["choice_rounds"]
     assert [r["chosen"] for r in rounds] == ["none"] and d["refits"] == rounds[0]["refits"]
+
+
+def test_a_first_round_removal_must_beat_removing_nothing_by_the_gain_bound(memorised):
+    """The same proposals and re-fits under every bound: one beyond every gain removes nothing,
+    one of 0 takes a removal only if it lowers the validation loss."""
+    train, ref, _, policy, _, _ = memorised
+    runs = {bound: auto(policy, train, ref, AutoOptions(rounds=1, gain_bound=bound), seed=0)
+            for bound in (None, 0.0, 1e6)}
+    tables = {b: r.diagnostics["choice_rounds"][0] for b, r in runs.items()}
+    assert len({t["refits"] for t in tables.values()}) == 1
+    assert tables[1e6]["chosen"] == "none" and tables[1e6]["n_removed"] == 0
+    assert not removed_by(runs[1e6]).any()
+    zero = tables[0.0]
+    assert zero["chosen"] != "none"
+    assert zero["validation_loss_chosen"] < zero["validation_loss_none"]
+    with pytest.raises(DemoscrubError, match="gain_bound"):
+        AutoOptions(gain_bound=-1.0)
 
 
 def test_rounds_must_be_positive_and_name_a_detectors_rounds(tmp_path):

@@ -891,10 +891,14 @@ def _choice_lines(d: dict) -> list[str]:
                      f"removes them first")
     measure = ("validation loss" if d.get("criterion", "squared") == "squared" else
                f"validation loss, mean log(1 + L / {d['criterion_knee']:.3g})")
+    bound = d.get("gain_bound")
+    rule = "the fewest removals within one standard error of the best were chosen" + (
+        "" if bound is None else
+        f", among those beating removing nothing by {bound:g} standard errors")
     lines += [
         f"  {measure}: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "
-        f"{best['n_removed']} rows); the fewest removals within one standard error were chosen",
+        f"{best['n_removed']} rows); {rule}",
         *_round_lines(d),
     ]
     if d.get("n_put_back"):

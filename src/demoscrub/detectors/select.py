@@ -53,12 +53,14 @@ nothing fitted to any benchmark:
    :data:`RACE_BOUND` standard errors behind the best proposal stops there, out of the
    choice; the others go on as if never paused (:func:`refit_proposals`).
 4. The choice is the proposal that removes the fewest demonstrations among those whose validation
-   loss is within one standard error (of the paired per-demonstration differences) of the best:
-   removing a demonstration has to earn its place, so a teacher loses as little as the evidence
-   allows. The error is clustered by validation episode when there are enough of them: the frames
-   of one episode err together, and on the benchmark's small clean ``sessions`` set (seed 0) a
-   re-fit without 2 random demonstrations moved the validation loss by 1-3 row-level standard
-   errors.
+   loss is within one standard error (of the paired per-demonstration differences) of the best,
+   among those that beat removing nothing by :data:`GAIN_BOUND` standard errors (removing
+   nothing when none does; ``gain_bound`` None: the one-standard-error rule alone, through
+   session 16): removing a demonstration has to earn its place, so a teacher loses as little as
+   the evidence allows. The error is clustered by validation episode when there are enough of
+   them: the frames of one episode err together, and on the benchmark's small clean
+   ``sessions`` set (seed 0) a re-fit without 2 random demonstrations moved the validation loss
+   by 1-3 row-level standard errors.
 5. A policy derived with many misleading demonstrations fits some of them well (a network
    memorises them), so one choice finds only part of them. While a choice removes something,
    and up to ``rounds`` rounds (3 by default), the choice is made again on the rows it keeps,
@@ -170,6 +172,17 @@ CONTRADICTED_MARGIN = 100.0
 #: (benchmarks/README.md, "Session 13: the proposals' re-fits raced").
 RACE_ITER = LBFGS_CHUNK
 RACE_BOUND = 4.0
+#: The standard errors (paired, clustered) by which a first round's removal must beat removing
+#: nothing on the validation rows. The one-standard-error rule alone compares the proposals with
+#: the best of them, never with removing nothing: where nothing helps, the best of some 30
+#: re-fits beats removing nothing by luck and a removal near it is taken. Two standard errors
+#: (a gain that one proposal shows by chance about 2 % of the time) is weaker than the
+#: Bonferroni bound of the later rounds, which on the generated sets gave up part of the gain.
+#: On the small sets (one round, every proposal re-fitted: benchmarks/auto_choice.py), against
+#: the rule alone, clean sets lost 0.19 % instead of 0.51 % (``sessions``) and 0.56 % instead of
+#: 0.93 % (``mocap``), precision at 8 % rose 0.70 -> 0.81 and 0.66 -> 0.72, and the test PCR
+#: stayed (29.05 against 28.82, 6.00 against 6.02; benchmarks/README.md, session 17).
+GAIN_BOUND = 2.0
 #: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
 #: mostly; beyond it every re-fit runs to the end without a pause.
 RACE_MEMORY = 2**30
@@ -192,7 +205,9 @@ class AutoOptions:
     11), the ``race_bound`` of :func:`refit_proposals` (None: every re-fit runs to the
     end), the validation ``criterion`` (:data:`CRITERIA`) and ``put_back``, the quantile of the
     teacher's held-out losses below which a chosen removal's rows go back
-    (:func:`put_back_rows`; None or 0: none do)."""
+    (:func:`put_back_rows`; None or 0: none do), and the ``gain_bound``: the standard errors by
+    which a first round's removal must beat removing nothing on the validation rows
+    (:func:`choose_gated`; None: :func:`choose` alone, the one-standard-error rule)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -209,6 +224,7 @@ class AutoOptions:
     race_bound: float | None = RACE_BOUND
     criterion: str = "log"
     put_back: float | None = None
+    gain_bound: float | None = GAIN_BOUND
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -237,6 +253,8 @@ class AutoOptions:
         positive("rounds", self.rounds)
         if self.race_bound is not None:
             positive("race_bound", self.race_bound)
+        if self.gain_bound is not None and not self.gain_bound >= 0:
+            raise DemoscrubError(f"gain_bound must be at least 0, got {self.gain_bound}")
         if self.put_back is not None and not 0 <= self.put_back < 1:
             raise DemoscrubError(f"put_back must lie in [0, 1), got {self.put_back}")
         positive("batch_size", self.batch_size)
@@ -809,7 +827,9 @@ def choice_round(
 
     def pick() -> tuple:
         if reused is None:
-            return choose(finished, removed, clusters)
+            if options.gain_bound is None:
+                return choose(finished, removed, clusters)
+            return choose_gated(finished, removed, clusters, bound=options.gain_bound)
         # the bound counts every proposal looked at, stopped early or not
         return choose_gated(finished, removed, clusters, bound=significance_bound(len(masks) - 1))
 
@@ -963,6 +983,7 @@ def auto(
         "n_validation": len(validation),
         "criterion": options.criterion,
         "criterion_knee": knee,
+        "gain_bound": options.gain_bound,
         "refits": sum(len(r.masks) for r in rounds),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
         "n_put_back": sum(r.n_put_back for r in rounds),
