@@ -9,11 +9,14 @@ from scipy.special import ndtri
 
 from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.jitter import (
+    CUT_SHIFT,
+    CUT_SPREAD,
     SHORTH_TO_STD,
     episode_jitter,
     frame_jitter,
     jitter,
     jitter_scores,
+    reweighted_tolerance,
     shorth_tolerance,
 )
 from demoscrub.detectors.pooled import episode_tolerance
@@ -93,18 +96,41 @@ def test_careless_episodes_and_only_they_are_flagged_whole():
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_with_a_third_careless_the_shortest_half_still_finds_them(seed):
-    """Why the shortest half: the median and MAD move toward contamination on one side."""
+def test_with_a_third_careless_the_reweighted_shortest_half_still_finds_them(seed):
+    """Why the shortest half: the median and MAD move toward contamination on one side; why
+    reweighted: the shortest half of all the episodes is wider than a correct half."""
     careless = np.arange(20)
     actions, predictions, episodes = smooth_episodes(careless=careless, seed=seed)
     scores, _ = episode_jitter(actions, predictions, episodes)
     flagged = np.isin(np.arange(60), episodes[scores < 0])
-    assert not flagged[20:].any()
-    assert flagged[careless].mean() >= 0.7
+    # The rule puts 2.5 % of the 40 correct episodes beyond it, 1 on average.
+    assert flagged[20:].sum() <= 2
+    assert flagged[careless].mean() >= 0.9
     per_episode = pd.Series(frame_jitter(actions, predictions, episodes)).groupby(
         episodes).median().to_numpy()
     median_rule = episode_tolerance(per_episode, np.arange(60))
-    assert (per_episode[careless] > median_rule).sum() < flagged[careless].sum()
+    shorth = per_episode[careless] > shorth_tolerance(per_episode)
+    assert (per_episode[careless] > median_rule).sum() <= shorth.sum() <= flagged[careless].sum()
+
+
+def test_the_reweighted_tolerance_is_its_own_fixed_point():
+    rng = np.random.default_rng(3)
+    values = np.exp(np.concatenate([rng.normal(0.0, 0.4, 60), rng.normal(1.5, 0.3, 30)]))
+    tolerance = reweighted_tolerance(values)
+    logs = np.log(values)
+    within = logs[logs <= np.log(tolerance)]
+    spread = within.std(ddof=1) / CUT_SPREAD
+    expected = np.exp(within.mean() + spread * (CUT_SHIFT + ndtri(0.975)))
+    np.testing.assert_allclose(tolerance, expected)
+    assert tolerance < shorth_tolerance(values)
+
+
+def test_on_a_clean_normal_sample_the_reweighted_rule_flags_its_share():
+    """The cut normal's mean and spread in closed form: a whole sample is cut where it belongs."""
+    logs = np.random.default_rng(4).normal(0.2, 0.5, 200_000)
+    tolerance = reweighted_tolerance(np.exp(logs))
+    np.testing.assert_allclose(np.log(tolerance), 0.2 + 0.5 * ndtri(0.975), atol=0.01)
+    assert abs((logs > np.log(tolerance)).mean() - 0.025) < 0.002
 
 
 def test_one_glitch_in_an_episode_does_not_raise_it():

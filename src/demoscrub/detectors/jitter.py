@@ -29,6 +29,16 @@ median and MAD move so far toward them that none is beyond tolerance, while the 
 stays among the correct ones. The price: the shortest half is a noisier estimate than the MAD
 (it converges as n^(-1/3)), so in some sets it puts a few more correct episodes beyond tau_J.
 
+Where a third of the episodes are careless, the shortest half of all of them holds three
+quarters of the correct ones and so is about 1.7 times as wide as a correct half: tau_J lies far
+out, among the careless episodes (on the small ``sessions`` set at 32 % it kept 12 of 29). So
+the shortest half only starts it: the tolerance is then re-estimated from the episodes within it
+(their mean and standard deviation of log J, corrected for a normal cut at the 97.5 % quantile),
+and again, until the episodes within it stay the same (:func:`reweighted_tolerance`, the
+reweighting step of robust location and scale estimators). The careless episodes beyond the
+first tolerance do not pull it out again; correct ones are a normal sample cut where the rule
+cuts it, so the correction keeps tau_J where it belongs on a clean set.
+
 It needs the rows of an episode in time order, as :mod:`demoscrub.detectors.temporal` does; where
 a moment has several camera views the frames are the moments (their median action and mean
 prediction), and every view gets its moment's score. Episodes of one frame say nothing (score 0).
@@ -101,13 +111,43 @@ def shorth_tolerance(values: np.ndarray, quantile: float = OUTLIER_QUANTILE) -> 
     return float(np.exp(centre + ndtri(quantile) * spread))
 
 
+#: For a normal sample cut at its 97.5 % quantile z, with l = phi(z) / Phi(z): how far the cut
+#: part's mean lies below the whole one's, in the whole one's standard deviations, l, and the
+#: ratio of their standard deviations, sqrt(1 - z l - l^2).
+_Z = float(ndtri(OUTLIER_QUANTILE))
+CUT_SHIFT = float(np.exp(-_Z**2 / 2) / np.sqrt(2 * np.pi) / OUTLIER_QUANTILE)
+CUT_SPREAD = float(np.sqrt(1 - _Z * CUT_SHIFT - CUT_SHIFT**2))
+#: The most re-estimations of :func:`reweighted_tolerance` (each changes which episodes lie within).
+MAX_REWEIGHTS = 100
+
+
+def reweighted_tolerance(values: np.ndarray) -> float:
+    """tau_J of ``values`` (module docstring): :func:`shorth_tolerance`, then exp(m + z s) of
+    the log values within it, s their standard deviation over :data:`CUT_SPREAD` and m their
+    mean plus s :data:`CUT_SHIFT`, again until the values within stay the same; the shortest
+    half's when fewer than 3 lie within."""
+    logs = np.log(np.maximum(values, np.finfo(float).tiny))
+    tolerance = shorth_tolerance(values)
+    within = logs <= np.log(tolerance)
+    for _ in range(MAX_REWEIGHTS):
+        if within.sum() < 3:
+            break
+        spread = logs[within].std(ddof=1) / CUT_SPREAD
+        tolerance = float(np.exp(logs[within].mean() + spread * (CUT_SHIFT + _Z)))
+        now = logs <= np.log(tolerance)
+        if (now == within).all():
+            break
+        within = now
+    return tolerance
+
+
 def episode_jitter(actions: np.ndarray, predictions: np.ndarray,
                    episodes: np.ndarray) -> tuple[np.ndarray, float]:
     """(tau_J - J of each row's episode, 0 for an episode of one frame; tau_J)."""
     codes, _ = pd.factorize(np.asarray(episodes))
     per_episode = pd.Series(frame_jitter(actions, predictions, episodes)).groupby(codes).median()
     measured = per_episode.to_numpy()
-    tolerance = shorth_tolerance(measured[~np.isnan(measured)])
+    tolerance = reweighted_tolerance(measured[~np.isnan(measured)])
     return np.nan_to_num(tolerance - measured, nan=0.0)[codes], tolerance
 
 
