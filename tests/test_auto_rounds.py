@@ -7,6 +7,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pandas as pd
 import pytest
 from click.testing import CliRunner
 from conftest import make_sets
@@ -151,3 +152,23 @@ def test_clean_says_what_each_round_chose(tmp_path, memorised):
     once = CliRunner().invoke(cli, ["clean", str(tmp_path / "t.csv"), str(tmp_path / "r.csv"),
                                     "--out", str(tmp_path / "p.csv"), "-q", "--rounds", "1"])
     assert once.exit_code == 0 and "round 2" not in once.output
+
+
+def test_clean_takes_the_gain_bound_and_says_it(tmp_path, memorised):
+    """--gain-bound reaches auto's choice: beyond every gain nothing is removed and the set is
+    written whole; the rule it chose by is printed; other detectors and negative bounds are
+    refused in one line, writing nothing."""
+    train, ref, *_ = memorised
+    write_demoset(train, tmp_path / "t.csv")
+    write_demoset(ref, tmp_path / "r.csv")
+    base = ["clean", str(tmp_path / "t.csv"), str(tmp_path / "r.csv"), "-q", "--rounds", "1"]
+    done = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "o.csv"),
+                                    "--gain-bound", "1e6"])
+    assert done.exit_code == 0, done.output
+    assert "auto: chose to remove nothing" in done.output
+    assert "beating removing nothing by 1e+06 standard errors" in done.output
+    assert len(pd.read_csv(tmp_path / "o.csv")) == len(train)
+    for extra in (["--gain-bound", "-1"], ["--detector", "cv-residual", "--gain-bound", "2"]):
+        refused = CliRunner().invoke(cli, [*base, "--out", str(tmp_path / "p.csv"), *extra])
+        assert refused.exit_code == 2 and "gain" in refused.output.replace("_", "-")
+        assert not (tmp_path / "p.csv").exists()

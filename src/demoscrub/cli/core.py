@@ -186,6 +186,14 @@ def influence_options(f):
         "rows (0: none go back; docs/detectors.md).",
     )(f)
     f = click.option(
+        "--gain-bound",
+        type=click.FloatRange(min=0),
+        default=None,
+        help="--detector auto: the standard errors by which a first round's removal must beat "
+        "removing nothing on the held-out reference rows, or nothing is removed (default 2; "
+        "docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--rounds",
         type=click.IntRange(min=1),
         default=None,
@@ -210,6 +218,7 @@ DETECTOR_OPTIONS = {
     "outlier_rule": "outlier_rule",
     "criterion": "criterion",
     "put_back": "put_back",
+    "gain_bound": "gain_bound",
     "rounds": "rounds",
 }
 
@@ -478,6 +487,7 @@ def influence(
     outlier_rule,
     criterion,
     put_back,
+    gain_bound,
     rounds,
     seed,
     as_json,
@@ -725,6 +735,7 @@ def clean(
     outlier_rule,
     criterion,
     put_back,
+    gain_bound,
     rounds,
     seed,
     as_json,

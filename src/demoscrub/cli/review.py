@@ -148,6 +148,7 @@ def review(
     outlier_rule,
     criterion,
     put_back,
+    gain_bound,
     rounds,
     seed,
     as_json,
