@@ -185,6 +185,19 @@ def test_the_gate_keeps_everything_unless_a_removal_beats_nothing_by_the_bound()
         assert choose_gated(losses, {(): 0, (7,): 1}) == ((7,) if earned else ())
 
 
+def test_the_gate_measures_against_the_baseline_it_is_given():
+    """With rows every proposal removes (the views' contradictions) the baseline is their key,
+    not (); a baseline whose re-fit stopped early is measured by the losses passed for it."""
+    none = np.full(100, 5.0)
+    losses = {(3,): none, (3, 7): none - gain_of(2.5), (3, 8, 9): none - gain_of(1.5)}
+    removed = {(3,): 1, (3, 7): 2, (3, 8, 9): 3}
+    assert choose_gated(losses, removed, bound=2.0, baseline=(3,)) == (3, 7)
+    assert choose_gated(losses, removed, bound=3.0, baseline=(3,)) == (3,)
+    later = {k: v for k, v in losses.items() if k != (3,)}
+    assert choose_gated(later, removed, bound=2.0, baseline=(3,), baseline_losses=none) == (3, 7)
+    assert choose_gated(later, removed, bound=3.0, baseline=(3,), baseline_losses=none) == (3,)
+
+
 def test_the_bound_grows_with_the_number_of_removals_proposed():
     bounds = [significance_bound(k) for k in (1, 5, 20)]
     assert bounds == sorted(bounds) and np.isclose(bounds[2], 2.8070338, atol=1e-6)

@@ -679,18 +679,22 @@ def choose_gated(
     clusters: np.ndarray | None = None,
     level: float = 0.05,
     bound: float | None = None,
+    baseline: tuple = (),
+    baseline_losses: np.ndarray | None = None,
 ) -> tuple:
-    """:func:`choose` among the removals whose gain over removing nothing (the key ``()``)
-    exceeds ``bound`` standard errors (default :func:`significance_bound` at ``level``);
-    removing nothing when none does."""
-    none = losses[()]
+    """:func:`choose` among the removals whose gain over removing nothing (the key
+    ``baseline``: ``()``, or the rows every proposal removes) exceeds ``bound`` standard errors
+    (default :func:`significance_bound` at ``level``); removing nothing when none does. The
+    ``baseline_losses`` are the baseline's when it is not among ``losses`` (its re-fit stopped
+    early)."""
+    none = losses[baseline] if baseline_losses is None else baseline_losses
     bound = significance_bound(len(losses) - 1, level) if bound is None else bound
     earned = {}
     for key, values in losses.items():
         gain = none - values
-        if key == () or gain.mean() > bound * standard_error(gain, clusters):
+        if key == baseline or gain.mean() > bound * standard_error(gain, clusters):
             earned[key] = values
-    return choose(earned, removed, clusters)
+    return choose(earned, removed, clusters) if earned else baseline
 
 
 def _rough_kept(rough: np.ndarray | None, removed: np.ndarray, episodes) -> dict:
@@ -825,13 +829,15 @@ def choice_round(
     removed = {key: int(mask.sum()) for key, mask in masks.items()}
     clusters = validation_clusters(validation)
 
+    baseline = next(iter(masks))  # removing nothing, or only what the views contradict
+
     def pick() -> tuple:
-        if reused is None:
-            if options.gain_bound is None:
-                return choose(finished, removed, clusters)
-            return choose_gated(finished, removed, clusters, bound=options.gain_bound)
-        # the bound counts every proposal looked at, stopped early or not
-        return choose_gated(finished, removed, clusters, bound=significance_bound(len(masks) - 1))
+        if reused is None and options.gain_bound is None:
+            return choose(finished, removed, clusters)
+        # a later round's bound counts every proposal looked at, stopped early or not
+        bound = options.gain_bound if reused is None else significance_bound(len(masks) - 1)
+        return choose_gated(finished, removed, clusters, bound=bound, baseline=baseline,
+                            baseline_losses=losses[baseline])
 
     chosen = pick()
     models = dict(zip(masks, models, strict=True))
