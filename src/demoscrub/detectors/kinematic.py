@@ -111,22 +111,30 @@ def _rotation_t(axis_angle: torch.Tensor) -> torch.Tensor:
     return eye - torch.sin(angle) * skew + (1 - torch.cos(angle)) * square
 
 
+def _outer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a b^T [N, 3, 3] of vectors [N, 3]."""
+    return a[:, :, None] * b[:, None, :]
+
+
 def _rotation_t_derivatives(axis_angle: torch.Tensor) -> torch.Tensor:
     """d R^T / d axis_angle[:, j] for j = 0, 1, 2: [3, N, 3, 3], differentiating
     :func:`_rotation_t` by hand (forward-mode autodiff here imported torch's compiler, 0.7 s of
-    every command that ran the detector)."""
+    every command that ran the detector). Products of cross-product matrices are written as
+    outer products, [a]x [b]x = b a^T - (a . b) I: batched 3 x 3 products were most of the
+    Jacobian's time."""
     angle, k = _angle_and_axis(axis_angle)
     skew = _skew(k)
-    square = skew @ skew
-    sin, cos = torch.sin(angle), torch.cos(angle)
     eye = torch.eye(3, dtype=k.dtype)
+    square = _outer(k, k) - (k * k).sum(-1)[:, None, None] * eye
+    sin, cos = torch.sin(angle), torch.cos(angle)
     out = []
     for j in range(3):
         d_angle = k[:, j, None, None]  # d theta / d a_j
         d_k = (eye[j] - k * k[:, j, None]) / angle[:, :, 0]
-        d_skew = _skew(d_k)
-        out.append(-cos * d_angle * skew - sin * d_skew + sin * d_angle * square
-                   + (1 - cos) * (d_skew @ skew + skew @ d_skew))
+        # d_skew @ skew + skew @ d_skew
+        d_square = _outer(k, d_k) + _outer(d_k, k) - 2 * (k * d_k).sum(-1)[:, None, None] * eye
+        out.append(-cos * d_angle * skew - sin * _skew(d_k) + sin * d_angle * square
+                   + (1 - cos) * d_square)
     return torch.stack(out)
 
 
@@ -159,30 +167,43 @@ def _project(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
     return (_image(seen) + params[:, None, 3:5]).reshape(len(params), -1)
 
 
-def _jacobian(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
-    """d _project / d params [N, 12, 8], in closed form: per-row autodiff of the projection was
-    most of the detector's time."""
-    axis = params[:, :3]
-    rotation_t = _rotation_t(axis)
-    d_rotation_t = _rotation_t_derivatives(axis)
+def _seen(points: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Image coordinates [N, P, 2] of points [N, P, 3] under the image rows [N, 2, 3] of a
+    camera (:func:`_image` of R^T points), as sums of products: batched 6 x 3 by 3 x 3 products
+    were slower."""
+    p, r = points[:, :, None], rows[:, None]
+    return p[..., 0] * r[..., 0] + p[..., 1] * r[..., 1] + p[..., 2] * r[..., 2]
+
+
+def _jacobian_t(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
+    """(d _project / d params)^T [N, 8, 12], in closed form: per-row autodiff of the
+    projection was most of the detector's time."""
+    n = len(params)
+    sign = torch.tensor([1.0, -1.0], dtype=params.dtype)[:, None]
+    # The image's x is the camera frame's y, its y minus the frame's z: rows 1 and 2 of R^T.
+    rows = _rotation_t(params[:, :3])[:, 1:] * sign
+    d_rows = _rotation_t_derivatives(params[:, :3])[:, :, 1:] * sign
     points = _points(params, limbs)
     half, upper, fore = torch.exp(params[:, 5:8]).unbind(-1)
-    zero = torch.zeros_like(limbs[:, 0])
+    out = torch.zeros(n, 8, 6, 2, dtype=params.dtype)
+    for j in range(3):
+        out[:, j] = _seen(points, d_rows[j])
+    out[:, 3, :, 0] = 1.0
+    out[:, 4, :, 1] = 1.0
     # Every point moves by half along +-y, the elbows and wrists by upper along the upper arm,
     # the wrists by fore along the forearm.
-    side = torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]] * 3, dtype=params.dtype)
-    upper_arm = torch.stack([zero, zero, limbs[:, 0], limbs[:, 2], limbs[:, 0], limbs[:, 2]], 1)
-    forearm = torch.stack([zero, zero, zero, zero, limbs[:, 1], limbs[:, 3]], 1)
-    d_lengths = torch.stack([
-        half[:, None, None] * side, upper[:, None, None] * upper_arm, fore[:, None, None] * forearm,
-    ])  # [3, N, 6, 3]
-    turned = torch.cat([
-        points @ d_rotation_t.transpose(-1, -2),
-        d_lengths @ rotation_t.transpose(1, 2),
-    ])  # [6, N, 6, 3]: the three axis-angle numbers, then the three log lengths
-    d_image = _image(turned).reshape(6, len(params), 12)
-    shift = torch.eye(2, dtype=params.dtype).repeat(6, 1).expand(len(params), 12, 2)
-    return torch.cat([d_image[:3].permute(1, 2, 0), shift, d_image[3:].permute(1, 2, 0)], dim=-1)
+    out[:, 5] = (half[:, None] * rows[:, :, 1])[:, None] * torch.tensor(
+        [1.0, -1.0] * 3, dtype=params.dtype)[None, :, None]
+    upper_arms = upper[:, None, None] * _seen(limbs[:, [0, 2]], rows)
+    out[:, 6, 2:4] = upper_arms
+    out[:, 6, 4:6] = upper_arms
+    out[:, 7, 4:6] = fore[:, None, None] * _seen(limbs[:, [1, 3]], rows)
+    return out.reshape(n, 8, 12)
+
+
+def _jacobian(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
+    """d _project / d params [N, 12, 8] (:func:`_jacobian_t` transposed)."""
+    return _jacobian_t(params, limbs).transpose(1, 2)
 
 
 #: A fit has settled when a step lowers its cost by at most this share (or the damping is
@@ -204,12 +225,12 @@ def _fit(params, limbs, observed, iterations):
     for _ in range(iterations):
         if not len(rows):
             break
-        jac = _jacobian(params, limbs)
-        normal = jac.transpose(1, 2) @ jac
+        jac_t = _jacobian_t(params, limbs)
+        normal = jac_t @ jac_t.transpose(1, 2)
         scaled = normal + damping[:, None, None] * (
             torch.diagonal(normal, dim1=1, dim2=2)[:, :, None] * eye + 1e-9 * eye
         )
-        step = torch.linalg.solve(scaled, -(jac.transpose(1, 2) @ current[:, :, None]))[..., 0]
+        step = torch.linalg.solve(scaled, -(jac_t @ current[:, :, None]))[..., 0]
         candidate = params + step
         new = _project(candidate, limbs) - observed
         new_cost = (new**2).sum(1)
