@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import pickle
 import time
+from dataclasses import replace
 
 import numpy as np
 import pandas as pd
@@ -70,6 +71,12 @@ RULES = ("one-se", "confirmed", "z2", "gated", "best")
 #: the suffix of their names.
 WITH_GAUSSIAN = ("residual", "refit-residual", "cv-residual", "cv-combined")
 GAUSSIAN = "/gaussian"
+#: The candidates that judge losses, and the suffix of their names under ``--view-losses both``
+#: where each view's own losses are judged (``AutoOptions.view_losses="row"``).
+LOSS_CANDIDATES = ("residual", "refit-residual", "cv-residual", "cv-episode", "cv-combined",
+                   "kinematic+cv", "sides+cv", "temporal+cv", "jitter+cv", "views+cv",
+                   "cv-moment")
+ROW = "/row"
 
 
 SUBSETS = {
@@ -77,6 +84,7 @@ SUBSETS = {
     "with-cv-forest": (*DEFAULT_CANDIDATES, "cv-forest"),
     "all": CANDIDATES,
     "union": (*DEFAULT_CANDIDATES, *(f"{name}{GAUSSIAN}" for name in WITH_GAUSSIAN)),
+    "rows": tuple(f"{n}{ROW}" if n in LOSS_CANDIDATES else n for n in DEFAULT_CANDIDATES),
     "no-jitter": tuple(n for n in DEFAULT_CANDIDATES if n not in ("jitter", "jitter+cv")),
 }
 
@@ -134,7 +142,7 @@ def criterion(losses, base_losses, criterion_name):
 
 def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, refit_iter=None,
               retrain=False, subsets=("default",), views=1, small=True, alphas=None,
-              tolerance="teacher", judges=("half",)):
+              tolerance="teacher", judges=("half",), view_losses="moment"):
     """Per-proposal rows and per-rule rows for one set; ``keep`` (a list) gets the raw evidence:
     every proposal's detectors, mask, validation losses and re-fit PCR."""
     bench = bench or generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views)
@@ -144,6 +152,7 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     names = sorted({name for subset in subsets for name in SUBSETS[subset]
                     if name in CANDIDATES}, key=CANDIDATES.index)
     options = AutoOptions(candidates=tuple(names),
+                          view_losses="moment" if view_losses == "both" else view_losses,
                           **({} if refit_iter is None else {"refit_max_iter": refit_iter}),
                           **({} if alphas is None else {"alphas": tuple(alphas)}))
     start = time.perf_counter()
@@ -160,6 +169,10 @@ def study_set(regime, errors, share, seed, policy_name, bench=None, keep=None, r
     if tolerance == "both":  # the chi-square rule's proposals beside the teacher's, renamed
         plain = candidate_scores(base, train, anchor, options, seed, quiet=True)
         scores |= {f"{name}{GAUSSIAN}": plain[name] for name in WITH_GAUSSIAN if name in plain}
+    if view_losses == "both":  # each view's own losses beside its moment's, renamed
+        rows = candidate_scores(base, train, anchor, replace(options, view_losses="row"), seed,
+                                quiet=True, validation=validation)
+        scores |= {f"{name}{ROW}": rows[name] for name in LOSS_CANDIDATES if name in rows}
     proposals, masks = propose(scores, options.alphas, None, len(train))
     l2 = policy_l2(base)
     raw, pcrs = {}, {}
@@ -267,13 +280,17 @@ def main() -> None:
     parser.add_argument("--tolerance", choices=("teacher", "gaussian", "both"), default="teacher",
                         help="the residual candidates' loss tolerance: widened to the tail of the "
                         "teacher's held-out losses (auto's default) or the chi-square rule alone")
+    parser.add_argument("--view-losses", choices=("moment", "row", "both"), default="moment",
+                        help="with camera views, what the loss candidates judge: each moment's "
+                        "median loss (auto's default), each view's own, or both (subset rows)")
     parser.add_argument("--judges", nargs="+", choices=("half", "whole"), default=["half"],
                         help="what judges the re-fits: the validation half of the reference set "
                         "(auto's), the whole set; the first is also the per-proposal rows'")
     args = parser.parse_args()
     extra = {"refit_iter": args.refit_iter, "retrain": args.retrain, "judges": tuple(args.judges),
              "subsets": tuple(args.subsets), "views": args.views, "small": not args.full,
-             "alphas": args.alphas, "tolerance": args.tolerance}
+             "alphas": args.alphas, "tolerance": args.tolerance,
+             "view_losses": args.view_losses}
     start = time.perf_counter()
     rows, chosen, evidence = [], [], []
     for regime in args.regimes:

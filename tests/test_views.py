@@ -370,3 +370,61 @@ def test_the_removal_log_says_why_each_row_goes_and_a_verdict_overrides(tmp_path
                     r["n_removed"] - (5 if k == 1 else 0)
                     for k, r in enumerate(rounds, start=1) if r["chosen"] != "none"}
         assert counts == {k: n for k, n in expected.items() if n}
+
+
+def hard_and_wrong_views(seed: int = 12):
+    """A linear task filmed by three views a moment (120 moments): one view of 10 moments sees
+    the state badly (far off, its action right for the true state), and every view of 6 other
+    moments records another moment's action; (train, reference, hard rows, wrong rows)."""
+    train, ref, _ = make_sets(n_train=120, n_ref=80, bad_frac=0.0, seed=seed)
+    rng = np.random.default_rng(seed)
+    states = np.repeat(train.states, V, axis=0) + rng.normal(0, 0.01, (360, train.states.shape[1]))
+    actions = np.repeat(train.actions, V, axis=0)
+    moments_hit = rng.choice(120, 16, replace=False)
+    hard = V * moments_hit[:10] + rng.integers(0, V, 10)
+    states[hard] += rng.choice([-3.0, 3.0], (10, states.shape[1]))
+    wrong = (V * moments_hit[10:, None] + np.arange(V)).ravel()
+    actions[wrong] = actions[(wrong + 31 * V) % 360] + 0.8
+    frame = pd.DataFrame({"frame": np.repeat(np.arange(120) % 10, V)})
+    viewed = DemoSet(states, actions, episodes=np.repeat(np.arange(120) // 10, V), extra=frame)
+    return viewed, ref, np.isin(np.arange(360), hard), np.isin(np.arange(360), wrong)
+
+
+LOSS_CANDIDATES = ("residual", "refit-residual", "cv-residual", "cv-combined", "views+cv",
+                   "cv-moment")
+
+
+def test_the_loss_candidates_judge_a_moments_median_so_a_badly_seen_view_is_kept():
+    viewed, ref, hard, wrong = hard_and_wrong_views()
+    policy, _ = fit_policy(viewed, "linear")
+    by_moment = candidate_scores(policy, viewed, ref, AutoOptions(), 0, True)
+    by_view = candidate_scores(policy, viewed, ref, AutoOptions(view_losses="row"), 0, True)
+    codes = moments(viewed)
+    for name in LOSS_CANDIDATES:
+        # One score per moment: the views of a moment share the action judged.
+        np.testing.assert_array_equal(by_moment[name], by_moment[name][np.unique(
+            codes, return_index=True)[1]][codes], err_msg=name)
+        assert not (by_moment[name][hard] < 0).any(), name
+        assert (by_moment[name][wrong] < 0).all(), name
+    # Judged view by view, the badly seen views are flagged for their own loss.
+    for name in LOSS_CANDIDATES:
+        assert (by_view[name][hard] < 0).all(), name
+        assert (by_view[name][wrong] < 0).all(), name
+    for name in ("views", "temporal", "jitter"):  # the policy's losses play no part
+        if name in by_moment:
+            np.testing.assert_array_equal(by_moment[name], by_view[name])
+
+
+def test_without_views_the_choice_of_view_losses_changes_nothing():
+    train, ref, _ = make_sets(n_train=120, n_ref=60, bad_frac=0.1, seed=5)
+    policy, _ = fit_policy(train, "linear")
+    by_moment = candidate_scores(policy, train, ref, AutoOptions(), 0, True)
+    by_view = candidate_scores(policy, train, ref, AutoOptions(view_losses="row"), 0, True)
+    assert list(by_moment) == list(by_view)
+    for name in by_moment:
+        np.testing.assert_array_equal(by_moment[name], by_view[name], err_msg=name)
+
+
+def test_an_unknown_view_losses_rule_is_refused_naming_the_known_ones():
+    with pytest.raises(DemoscrubError, match="moment, row"):
+        AutoOptions(view_losses="camera")

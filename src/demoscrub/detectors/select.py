@@ -109,6 +109,7 @@ from demoscrub.detectors.temporal import applies as has_frames
 from demoscrub.detectors.views import (
     agreement_scores,
     contradictions,
+    moment_median,
     moment_scores,
     moments,
 )
@@ -148,6 +149,9 @@ WIDENED = (
 #: rule to the tail of the teacher's own held-out losses (:func:`teacher_tail`), ``gaussian``
 #: keeps the chi-square rule alone (``auto`` through session 9).
 OUTLIER_RULES = ("teacher", "gaussian")
+#: What the loss candidates judge where camera views record each moment: ``moment``, the median
+#: of the losses of its views (the action the moment shares); ``row``, each view's own.
+VIEW_LOSSES = ("moment", "row")
 #: How a proposal's re-fit is judged on the validation part: ``log`` (the default), the mean of
 #: log(1 + L / c) with L each row's mean squared action error and c the median L of theta_hat
 #: there (:func:`criterion_losses`): linear in L below the teacher's typical error, logarithmic
@@ -225,6 +229,7 @@ class AutoOptions:
     criterion: str = "log"
     put_back: float | None = None
     gain_bound: float | None = GAIN_BOUND
+    view_losses: str = "moment"
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -234,6 +239,9 @@ class AutoOptions:
             if rule not in OUTLIER_RULES:
                 raise DemoscrubError(f"unknown {kind} rule {rule!r}; expected one of "
                                      f"{', '.join(OUTLIER_RULES)}")
+        if self.view_losses not in VIEW_LOSSES:
+            raise DemoscrubError(f"unknown view losses {self.view_losses!r}; expected one of "
+                                 f"{', '.join(VIEW_LOSSES)}")
         if self.criterion not in CRITERIA:
             raise DemoscrubError(f"unknown criterion {self.criterion!r}; expected one of "
                                  f"{', '.join(CRITERIA)}")
@@ -392,20 +400,31 @@ def candidate_scores(
         teacher_tail(policy, anchor, validation, options, seed) if tolerance_scale is None
         else tolerance_scale
     )
-    row_tolerance = scale * outlier_tolerance(held.losses[held.kept], train.action_dim)
-    row = row_tolerance - held.losses
+    codes = moments(train)
+    pooled = codes if options.view_losses == "moment" else None
+    k = train.action_dim
     residual, residual_tolerance = residual_scores(policy.module, train,
                                                    batch_size=options.batch_size)
+    held_losses = held.losses if pooled is None else moment_median(held.losses, pooled)
+    row_tolerance = scale * outlier_tolerance(held_losses[held.kept], k)
+    row = row_tolerance - held_losses
     scores = {
         "residual": residual + (scale - 1) * residual_tolerance,
         "refit-residual": held.refit_scores + (scale - 1) * held.refit_tolerance,
         "cv-residual": row,
     }
+    if pooled is not None:  # the in-sample losses too, against tolerances of the pooled ones
+        for name, values, tolerance, typical in (
+            ("residual", residual, residual_tolerance, slice(None)),
+            ("refit-residual", held.refit_scores, held.refit_tolerance, held.kept),
+        ):
+            losses = moment_median(tolerance - values, pooled)
+            scores[name] = scale * outlier_tolerance(losses[typical], k) - losses
     has_episodes = train.episodes is not None and len(np.unique(train.episodes)) < len(train)
     if has_episodes:
-        pooled, _ = episode_scores(held.losses, train.episodes)
-        scores["cv-episode"] = pooled
-        scores["cv-combined"] = np.minimum(row, pooled)
+        episode, _ = episode_scores(held_losses, train.episodes)
+        scores["cv-episode"] = episode
+        scores["cv-combined"] = np.minimum(row, episode)
     if applies(train):
         if misfit_squared is None:
             misfit_squared = misfit(train.states, train.actions) ** 2
@@ -426,7 +445,6 @@ def candidate_scores(
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
-    codes = moments(train)
     contradicted = rough = None
     shift = 0.0
     if codes is not None:
