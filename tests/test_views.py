@@ -428,3 +428,37 @@ def test_without_views_the_choice_of_view_losses_changes_nothing():
 def test_an_unknown_view_losses_rule_is_refused_naming_the_known_ones():
     with pytest.raises(DemoscrubError, match="moment, row"):
         AutoOptions(view_losses="camera")
+
+
+def test_clean_judges_moments_by_default_says_so_and_takes_view_losses_row(tmp_path):
+    viewed, ref, hard, wrong = hard_and_wrong_views()
+    ids = np.array([f"r{i}" for i in range(len(viewed))])
+    viewed = DemoSet(viewed.states, viewed.actions, ids=ids, episodes=viewed.episodes,
+                     extra=viewed.extra)
+    write_demoset(viewed, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    said = "judged each moment's median loss over its camera views"
+    outputs = {}
+    for rule in (None, "row"):
+        out = tmp_path / f"kept-{rule}.csv"
+        done = CliRunner().invoke(cli, [
+            "clean", str(tmp_path / "train.csv"), str(tmp_path / "ref.csv"), "--policy",
+            "linear", "--out", str(out), *(["--view-losses", rule] if rule else [])])
+        assert done.exit_code == 0, done.output
+        outputs[rule] = set(read_demoset(out).ids)
+        assert (said in done.output) == (rule is None), done.output
+    assert set(ids[hard]) <= outputs[None]  # every badly seen view kept
+    assert not set(ids[wrong]) & outputs[None]
+    refused = CliRunner().invoke(cli, ["clean", str(tmp_path / "train.csv"),
+                                       str(tmp_path / "ref.csv"), "--view-losses", "camera",
+                                       "--out", str(tmp_path / "never.csv")])
+    assert refused.exit_code == 2 and not (tmp_path / "never.csv").exists()
+    assert "camera" in refused.output
+
+
+def test_the_view_losses_offered_are_the_ones_auto_knows():
+    from demoscrub.detectors.select import VIEW_LOSSES
+
+    for name in ("clean", "influence", "review"):
+        option = next(p for p in cli.commands[name].params if p.name == "view_losses")
+        assert tuple(option.type.choices) == VIEW_LOSSES, name

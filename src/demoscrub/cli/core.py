@@ -194,6 +194,15 @@ def influence_options(f):
         "docs/detectors.md).",
     )(f)
     f = click.option(
+        "--view-losses",
+        type=click.Choice(("moment", "row")),  # select.VIEW_LOSSES (imported late)
+        default=None,
+        help="--detector auto, with camera views of a moment (an episode and a frame column): "
+        "what its loss candidates judge; moment (default): the median loss of the moment's "
+        "views, the action they share, so that a view the policy cannot read is kept; row: "
+        "each view's own loss (docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--rounds",
         type=click.IntRange(min=1),
         default=None,
@@ -219,6 +228,7 @@ DETECTOR_OPTIONS = {
     "criterion": "criterion",
     "put_back": "put_back",
     "gain_bound": "gain_bound",
+    "view_losses": "view_losses",
     "rounds": "rounds",
 }
 
@@ -488,6 +498,7 @@ def influence(
     criterion,
     put_back,
     gain_bound,
+    view_losses,
     rounds,
     seed,
     as_json,
@@ -736,6 +747,7 @@ def clean(
     criterion,
     put_back,
     gain_bound,
+    view_losses,
     rounds,
     seed,
     as_json,
@@ -906,6 +918,9 @@ def _choice_lines(d: dict) -> list[str]:
     rule = "the fewest removals within one standard error of the best were chosen" + (
         "" if bound is None else
         f", among those beating removing nothing by {bound:g} standard errors")
+    if d.get("view_losses") == "moment":
+        lines.append("  the loss candidates judged each moment's median loss over its camera "
+                     "views (the action they share): a view the policy cannot read is kept")
     lines += [
         f"  {measure}: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "

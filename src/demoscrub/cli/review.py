@@ -149,6 +149,7 @@ def review(
     criterion,
     put_back,
     gain_bound,
+    view_losses,
     rounds,
     seed,
     as_json,

@@ -18,7 +18,12 @@ nothing fitted to any benchmark:
    anchor part) and ``temporal+cv`` likewise, and the careless
    operators' ``jitter`` (:mod:`demoscrub.detectors.jitter`) and ``jitter+cv``; with several
    camera views of a moment ``views``, ``views+cv`` and ``cv-moment``
-   (:mod:`demoscrub.detectors.views`), a view the others contradict removed by every proposal;
+   (:mod:`demoscrub.detectors.views`), a view the others contradict removed by every proposal,
+   and every loss candidate judging a row by the median loss of its moment's views
+   (``view_losses="moment"``): the views share the action, and a view the policy cannot read
+   has a high loss of its own that the teacher's held-out loss gains from removing (on the
+   benchmark's 23-view small clean ``mocap`` set the first round removed 245 correct views
+   judging each view's own, 28 judging the moments'; benchmarks/README.md, session 18);
    on request the policy-free ``cv-forest`` (:mod:`demoscrub.detectors.forest`), a random
    forest's own cross-validation against the same anchor part. The residual candidates'
    tolerances assume Gaussian action errors (the chi-square rule); the teacher's own
@@ -1008,6 +1013,7 @@ def auto(
         "criterion": options.criterion,
         "criterion_knee": knee,
         "gain_bound": options.gain_bound,
+        "view_losses": options.view_losses if moments(train) is not None else None,
         "refits": sum(len(r.masks) for r in rounds),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
         "n_put_back": sum(r.n_put_back for r in rounds),
