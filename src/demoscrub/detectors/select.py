@@ -398,7 +398,8 @@ def candidate_scores(
     check's squared misfits ``misfit_squared`` likewise (it needs no policy), and the widening
     of its tolerance to the tail of the teacher's own misfits (every reference row: anchor and
     validation), ``kinematic_scale``, and ``sides``' z of the rows with its tolerance (from
-    every reference row)."""
+    every reference row). Where moments have camera views and ``options.view_losses`` is
+    ``"moment"``, every loss candidate judges each row by its moment's median loss."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
     scale = 1.0 if not widen else (
