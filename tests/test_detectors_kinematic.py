@@ -11,7 +11,7 @@ from demoscrub.data.demoset import DemoSet
 from demoscrub.detectors.kinematic import (
     MIN_TEACHER_ROWS,
     KinematicOptions,
-    _jacobian,
+    _jacobian_t,
     _project,
     kinematic,
     limb_directions,
@@ -84,7 +84,7 @@ def test_the_closed_form_jacobian_is_the_projections_derivative():
         rng.normal(0, 0.6, (5, 3)), rng.uniform(200, 400, (5, 2)), rng.normal(4.5, 0.2, (5, 3)),
     ]))
     params[0, :3] = 0.0  # the fit's first start: no turn at all
-    jacobian = _jacobian(params, limbs)
+    jacobian = _jacobian_t(params, limbs).transpose(1, 2)
     for n in range(5):
         expected = torch.autograd.functional.jacobian(
             lambda p, n=n: _project(p[None], limbs[n : n + 1])[0], params[n]

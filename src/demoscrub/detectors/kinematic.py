@@ -201,11 +201,6 @@ def _jacobian_t(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
     return out.reshape(n, 8, 12)
 
 
-def _jacobian(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
-    """d _project / d params [N, 12, 8] (:func:`_jacobian_t` transposed)."""
-    return _jacobian_t(params, limbs).transpose(1, 2)
-
-
 #: A fit has settled when a step lowers its cost by at most this share (or the damping is
 #: at its cap): the rest of the iterations would change the misfit by less than that.
 SETTLED = 1e-12

@@ -414,16 +414,14 @@ def candidate_scores(
     held_losses = held.losses if pooled is None else moment_median(held.losses, pooled)
     row_tolerance = scale * outlier_tolerance(held_losses[held.kept], k)
     row = row_tolerance - held_losses
-    scores = {
-        "residual": residual + (scale - 1) * residual_tolerance,
-        "refit-residual": held.refit_scores + (scale - 1) * held.refit_tolerance,
-        "cv-residual": row,
-    }
-    if pooled is not None:  # the in-sample losses too, against tolerances of the pooled ones
-        for name, values, tolerance, typical in (
-            ("residual", residual, residual_tolerance, slice(None)),
-            ("refit-residual", held.refit_scores, held.refit_tolerance, held.kept),
-        ):
+    scores = {"cv-residual": row}
+    for name, values, tolerance, typical in (
+        ("residual", residual, residual_tolerance, slice(None)),
+        ("refit-residual", held.refit_scores, held.refit_tolerance, held.kept),
+    ):
+        if pooled is None:
+            scores[name] = values + (scale - 1) * tolerance
+        else:  # the moments' median losses, against a tolerance of the medians
             losses = moment_median(tolerance - values, pooled)
             scores[name] = scale * outlier_tolerance(losses[typical], k) - losses
     has_episodes = train.episodes is not None and len(np.unique(train.episodes)) < len(train)
