@@ -57,7 +57,8 @@ def judged(train, misleading, bench, policy_name, seed, options, before, oracle,
 def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
               kinematic_rules=False, without_sides=False, sides_only=False,
-              criteria=False, put_back=None, base_options=None, gain_bounds=None) -> list[dict]:
+              criteria=False, put_back=None, base_options=None, gain_bounds=None,
+              views=1, per_view=False, placebos=None) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -72,8 +73,12 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     one, and the log one with ``sides``, ``sides+cv`` among the candidates; ``put_back`` (a
     list of quantiles): `auto` with ``base_options`` putting back at each; ``gain_bounds`` (a
     list, None for the one-standard-error rule alone): `auto` with ``base_options`` and each
-    first-round gain bound."""
-    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors)
+    first-round gain bound; ``placebos`` (a list of counts): `auto` with ``base_options`` and
+    each count of the first round's placebo re-fits. Every moment is seen by ``views``
+    cameras (``per_view``: one-image errors on single views,
+    :func:`~demoscrub.experiments.generator.generate_benchmark`)."""
+    bench = generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views,
+                               per_view=per_view)
     if share:
         train = bench.corrupted[share]
         misleading = bench.labels[share]["misleading"].to_numpy() == 1
@@ -122,6 +127,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     if put_back:
         variants = [(f"put back {q:g}", replace(base_options, put_back=q), base)
                     for q in put_back]
+    if placebos is not None:
+        variants = [(f"placebos {p}", replace(base_options, placebos=p), base)
+                    for p in placebos]
     if gain_bounds:
         variants = [("one-se" if b is None else f"gain bound {b:g}",
                      replace(base_options, gain_bound=b), base) for b in gain_bounds]
@@ -179,6 +187,11 @@ def main() -> None:
     parser.add_argument("--gain-bounds", nargs="+",
                         help="auto (--rounds, --criterion) with each first-round gain bound in "
                         "standard errors ('none': the one-standard-error rule alone)")
+    parser.add_argument("--placebos", nargs="+", type=int,
+                        help="auto (--rounds, --criterion) with each count of placebo re-fits")
+    parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
+    parser.add_argument("--per-view", action="store_true",
+                        help="one-image errors on single views, the shares counting rows")
     parser.add_argument("--csv", help="write every row here")
     args = parser.parse_args()
     base_options = AutoOptions(rounds=args.rounds, criterion=args.criterion)
@@ -203,7 +216,8 @@ def main() -> None:
                               kinematic_rules=args.kinematic_rules,
                               without_sides=args.sides, sides_only=args.sides_only,
                               criteria=args.criteria, put_back=args.put_back,
-                              base_options=base_options,
+                              base_options=base_options, views=args.views,
+                              per_view=args.per_view, placebos=args.placebos,
                               gain_bounds=None if not args.gain_bounds else [
                                   None if b == "none" else float(b) for b in args.gain_bounds])
     table = pd.DataFrame(rows)

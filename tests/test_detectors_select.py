@@ -18,8 +18,11 @@ from demoscrub.detectors.select import (
     choose,
     choose_confirmed,
     choose_gated,
+    comparison_error,
     criterion_knee,
     criterion_losses,
+    lottery_variance,
+    placebo_masks,
     put_back_rows,
     significance_bound,
     split_reference,
@@ -196,6 +199,76 @@ def test_the_gate_measures_against_the_baseline_it_is_given():
     later = {k: v for k, v in losses.items() if k != (3,)}
     assert choose_gated(later, removed, bound=2.0, baseline=(3,), baseline_losses=none) == (3, 7)
     assert choose_gated(later, removed, bound=3.0, baseline=(3,), baseline_losses=none) == (3,)
+
+
+def test_the_re_fits_lottery_counts_in_the_gate_and_the_one_standard_error_rule():
+    none = np.full(100, 5.0)
+    gain = gain_of(2.5)
+    error = standard_error(gain, None)
+    assert np.isclose(comparison_error(gain, None, 0.3 * error**2), np.sqrt(1.6) * error)
+    losses = {(): none, (7,): none - gain}
+    removed = {(): 0, (7,): 1}
+    # 2.5 errors beat 2 x sqrt(1 + 2 x lottery / error^2) errors while the lottery < 0.28 error^2.
+    assert choose_gated(losses, removed, bound=2.0) == (7,)
+    assert choose_gated(losses, removed, bound=2.0, lottery=0.25 * error**2) == (7,)
+    assert choose_gated(losses, removed, bound=2.0, lottery=0.3 * error**2) == ()
+    # A removal 1.5 errors behind the best is within one error once the lottery adds 1.25 of them
+    # squared (twice): the fewer rows are taken.
+    behind = {(): none, (1,): none - gain_of(4.0) + gain_of(1.5), (1, 2): none - gain_of(4.0)}
+    rows = {(): 0, (1,): 1, (1, 2): 2}
+    assert choose(behind, rows) == (1, 2)
+    error = standard_error(gain_of(1.5), None)
+    assert choose(behind, rows, lottery=0.5 * error**2) == (1, 2)  # sqrt(2) < 1.5
+    assert choose(behind, rows, lottery=0.7 * error**2) == (1,)  # sqrt(2.4) > 1.5
+
+
+def test_the_lottery_is_the_placebos_spread_of_gains_beyond_their_sampling_error():
+    none = np.full(100, 5.0)
+    # Gains without spread over the rows: no sampling error, the lottery is their variance.
+    exact = [none - 0.1, none - 0.3, none - 0.2]
+    assert np.isclose(lottery_variance(none, exact, None), np.var([0.1, 0.3, 0.2], ddof=1))
+    # The same mean gain with spread: what the gains' spread shows is all sampling error.
+    noisy = [none - gain_of(1.0), none - gain_of(1.0)[::-1]]
+    assert lottery_variance(none, noisy, None) == 0.0
+    assert lottery_variance(none, exact[:1], None) == 0.0  # one placebo says nothing
+
+
+def test_placebos_remove_random_whole_units_of_the_proposals_sizes_beyond_the_settled():
+    n = 200
+    settled = np.zeros(n, dtype=bool)
+    settled[[0, 1, 2]] = True
+    units = np.arange(n) // 4  # moments of 4 views
+    sizes = [5, 9, 40, 41, 120]
+    masks = placebo_masks(sizes, settled, units, 5, seed=3)
+    assert len(masks) == 5
+    for mask, size in zip(masks, sorted(sizes), strict=True):
+        assert mask[settled].all()
+        beyond = mask & ~settled
+        assert size <= beyond.sum() < size + 4  # whole units, the first reaching the size
+        for unit in np.unique(units[beyond]):  # every free row of a touched unit goes
+            assert beyond[(units == unit) & ~settled].all()
+    again = placebo_masks(sizes, settled, units, 5, seed=3)
+    assert all(np.array_equal(a, b) for a, b in zip(masks, again, strict=True))
+    other = placebo_masks(sizes, settled, units, 5, seed=4)
+    assert not all(np.array_equal(a, b) for a, b in zip(masks, other, strict=True))
+    # Two placebos spread over the sizes take the smallest and the largest; rows without units.
+    two = placebo_masks(sizes, settled, None, 2, seed=0)
+    assert [int((m & ~settled).sum()) for m in two] == [5, 120]
+    assert placebo_masks([], settled, None, 4, seed=0) == []
+
+
+def test_auto_counts_the_placebos_lottery_and_without_placebos_none():
+    train, ref, _ = make_sets(n_train=200, n_ref=80, bad_frac=0.1, seed=7)
+    policy, _ = fit_policy(train, "linear")
+    d = auto(policy, train, ref, AutoOptions(placebos=4, rounds=1), seed=3).diagnostics
+    assert d["placebo_refits"] == len(d["placebo_sizes"]) == len(d["placebo_gains"]) == 4
+    assert d["lottery_sd"] >= 0.0
+    sizes = [c["n_removed"] for c in d["candidates"] if c["detector"] != "none"]
+    assert min(sizes) <= min(d["placebo_sizes"]) and max(d["placebo_sizes"]) <= max(sizes)
+    off = auto(policy, train, ref, AutoOptions(placebos=0, rounds=1), seed=3).diagnostics
+    assert off["lottery_sd"] == 0.0 and off["placebo_refits"] == 0 and not off["placebo_gains"]
+    with pytest.raises(DemoscrubError, match="placebos"):
+        AutoOptions(placebos=-1)
 
 
 def test_the_bound_grows_with_the_number_of_removals_proposed():
@@ -402,7 +475,8 @@ def test_put_back_returns_the_rows_the_model_gets_right_and_never_the_misleading
 def test_auto_puts_back_what_its_re_fit_gets_right_and_algorithm1_removes_the_rest():
     train, ref, bad = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=6)
     policy, _ = fit_policy(train, "mlp", seed=2)
-    options = AutoOptions(rounds=1, criterion="squared")
+    # Without placebos: their lottery takes a smaller choice here, of which none goes back.
+    options = AutoOptions(rounds=1, criterion="squared", placebos=0)
     once = auto(policy, train, ref, options, seed=2)
     back = auto(policy, train, ref, replace(options, put_back=0.9), seed=2)
     d = back.diagnostics

@@ -203,6 +203,14 @@ def influence_options(f):
         "each view's own loss (docs/detectors.md).",
     )(f)
     f = click.option(
+        "--placebos",
+        type=click.IntRange(min=0),
+        default=None,
+        help="--detector auto: re-fits without random rows beside the first round's proposals; "
+        "how far they move the held-out loss by chance counts in every comparison of the "
+        "choice (default 8; 0: none, docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--rounds",
         type=click.IntRange(min=1),
         default=None,
@@ -229,6 +237,7 @@ DETECTOR_OPTIONS = {
     "put_back": "put_back",
     "gain_bound": "gain_bound",
     "view_losses": "view_losses",
+    "placebos": "placebos",
     "rounds": "rounds",
 }
 
@@ -499,6 +508,7 @@ def influence(
     put_back,
     gain_bound,
     view_losses,
+    placebos,
     rounds,
     seed,
     as_json,
@@ -748,6 +758,7 @@ def clean(
     put_back,
     gain_bound,
     view_losses,
+    placebos,
     rounds,
     seed,
     as_json,
@@ -915,9 +926,18 @@ def _choice_lines(d: dict) -> list[str]:
     measure = ("validation loss" if d.get("criterion", "squared") == "squared" else
                f"validation loss, mean log(1 + L / {d['criterion_knee']:.3g})")
     bound = d.get("gain_bound")
-    rule = "the fewest removals within one standard error of the best were chosen" + (
+    lottery = d.get("lottery_sd", 0.0)
+    unit = "standard error" + (" (the re-fits' lottery included)" if lottery > 0 else "")
+    rule = f"the fewest removals within one {unit} of the best were chosen" + (
         "" if bound is None else
         f", among those beating removing nothing by {bound:g} standard errors")
+    if d.get("placebo_refits"):
+        gains = d["placebo_gains"]
+        lines.append(
+            f"  {d['placebo_refits']} re-fits without {min(d['placebo_sizes'])}-"
+            f"{max(d['placebo_sizes'])} random rows changed the validation loss by "
+            f"{min(gains):+.3g} to {max(gains):+.3g}: the re-fits' lottery, sd {lottery:.3g} "
+            f"beyond the validation rows' sampling error, counts in every comparison")
     if d.get("view_losses") == "moment":
         lines.append("  the loss candidates judged each moment's median loss over its camera "
                      "views (the action they share): a view the policy cannot read is kept")

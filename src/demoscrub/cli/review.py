@@ -150,6 +150,7 @@ def review(
     put_back,
     gain_bound,
     view_losses,
+    placebos,
     rounds,
     seed,
     as_json,

@@ -192,6 +192,16 @@ RACE_BOUND = 4.0
 #: 0.93 % (``mocap``), precision at 8 % rose 0.70 -> 0.81 and 0.66 -> 0.72, and the test PCR
 #: stayed (29.05 against 28.82, 6.00 against 6.02; benchmarks/README.md, session 17).
 GAIN_BOUND = 2.0
+#: Re-fits without random rows (placebos) in the first round, beside the proposals. Which rows go
+#: and where the optimiser stops (each re-fit ends short of its minimum, on a path the removal
+#: changes) move a re-fit's validation loss by chance, and the validation rows' spread does not
+#: show it: on the benchmark's small clean ``mocap`` sets, one view and 23, re-fits without 1-4 %
+#: random rows beat removing nothing by more than 2 of those standard errors 6-17 % of the time
+#: (their gains spread by 1.5-1.7 standard errors where the rows' spread expects 1), on
+#: ``sessions`` never (1.0-1.15; benchmarks/README.md, session 19). The spread of the placebos'
+#: gains beyond their sampling error is the re-fits' lottery variance (:func:`lottery_variance`),
+#: which every comparison of the choice counts (:func:`comparison_error`).
+PLACEBOS = 8
 #: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
 #: mostly; beyond it every re-fit runs to the end without a pause.
 RACE_MEMORY = 2**30
@@ -216,7 +226,10 @@ class AutoOptions:
     teacher's held-out losses below which a chosen removal's rows go back
     (:func:`put_back_rows`; None or 0: none do), and the ``gain_bound``: the standard errors by
     which a first round's removal must beat removing nothing on the validation rows
-    (:func:`choose_gated`; None: :func:`choose` alone, the one-standard-error rule)."""
+    (:func:`choose_gated`; None: :func:`choose` alone, the one-standard-error rule), the
+    ``view_losses`` of the loss candidates (:data:`VIEW_LOSSES`) and the first round's
+    ``placebos``, re-fits without random rows that calibrate the standard errors
+    (:func:`placebo_masks`; 0: none, every factor 1, through session 18)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -235,6 +248,7 @@ class AutoOptions:
     put_back: float | None = None
     gain_bound: float | None = GAIN_BOUND
     view_losses: str = "moment"
+    placebos: int = PLACEBOS
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -270,6 +284,9 @@ class AutoOptions:
             raise DemoscrubError(f"gain_bound must be at least 0, got {self.gain_bound}")
         if self.put_back is not None and not 0 <= self.put_back < 1:
             raise DemoscrubError(f"put_back must lie in [0, 1), got {self.put_back}")
+        if not isinstance(self.placebos, int) or self.placebos < 0:
+            raise DemoscrubError(f"placebos must be a whole number at least 0, got "
+                                 f"{self.placebos!r}")
         positive("batch_size", self.batch_size)
         if self.workers is not None:
             positive("workers", self.workers)
@@ -616,18 +633,67 @@ def standard_error(difference: np.ndarray, clusters: np.ndarray | None) -> float
     return float(np.sqrt(g / (g - 1) * (residual**2).sum()) / n)
 
 
+def placebo_masks(
+    sizes: list[int], settled: np.ndarray, units: np.ndarray | None, count: int, seed: int
+) -> list[np.ndarray]:
+    """``count`` removals of random rows beyond the ``settled`` ones (which each removes too), of
+    sizes spread evenly over the proposals' ``sizes`` (rows removed beyond the settled), by
+    whole ``units`` (moments or groups; rows when None): seeded by ``seed``. None for no sizes."""
+    free = np.flatnonzero(~settled)
+    if not sizes or count < 1 or len(free) < 2:
+        return []
+    ordered = np.sort(sizes)
+    picked = ordered[np.round(np.linspace(0, len(ordered) - 1, count)).astype(int)]
+    codes = free if units is None else np.asarray(units)[free]
+    kinds, index, counts = np.unique(codes, return_inverse=True, return_counts=True)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, PLACEBOS]))
+    masks = []
+    for size in picked:
+        order = rng.permutation(len(kinds))
+        taken = np.cumsum(counts[order])
+        last = min(int(np.searchsorted(taken, min(size, len(free) - 1))), len(kinds) - 2)
+        mask = settled.copy()
+        mask[free[np.isin(index, order[: last + 1])]] = True
+        masks.append(mask)
+    return masks
+
+
+def lottery_variance(baseline: np.ndarray, placebos: list[np.ndarray],
+                     clusters: np.ndarray | None) -> float:
+    """The variance a re-fit's validation loss has beyond the validation rows' sampling error:
+    the spread of the ``placebos``' mean gains over removing nothing (``baseline``'s losses),
+    less the mean of their squared standard errors (paired, clustered), at least 0; 0 with
+    fewer than 2 placebos. Which rows go and where the optimiser stops move a re-fit's loss by
+    chance; a removal's gain has to stand out against that too."""
+    if len(placebos) < 2:
+        return 0.0
+    gains = np.array([(baseline - losses).mean() for losses in placebos])
+    sampling = np.mean([standard_error(baseline - losses, clusters) ** 2 for losses in placebos])
+    return max(0.0, float(gains.var(ddof=1) - sampling))
+
+
+def comparison_error(difference: np.ndarray, clusters: np.ndarray | None,
+                     lottery: float = 0.0) -> float:
+    """The standard error of the mean of ``difference`` between two re-fits' validation losses:
+    the validation rows' sampling error (:func:`standard_error`) and each re-fit's own
+    ``lottery`` variance (:func:`lottery_variance`)."""
+    return float(np.sqrt(standard_error(difference, clusters) ** 2 + 2.0 * lottery))
+
+
 def choose(
     losses: dict[tuple, np.ndarray],
     removed: dict[tuple, int],
     clusters: np.ndarray | None = None,
+    lottery: float = 0.0,
 ) -> tuple:
     """The proposal removing the fewest rows among those within one standard error of the best
-    mean validation loss (paired differences, clustered by ``clusters``)."""
+    mean validation loss (paired differences, clustered by ``clusters``, with the re-fits'
+    ``lottery`` variance: :func:`comparison_error`)."""
     best = min(losses, key=lambda key: losses[key].mean())
     within = []
     for key, values in losses.items():
         difference = values - losses[best]
-        if difference.mean() <= standard_error(difference, clusters):
+        if difference.mean() <= comparison_error(difference, clusters, lottery):
             within.append(key)
     return min(within, key=lambda key: (removed[key], losses[key].mean()))
 
@@ -703,20 +769,21 @@ def choose_gated(
     bound: float | None = None,
     baseline: tuple = (),
     baseline_losses: np.ndarray | None = None,
+    lottery: float = 0.0,
 ) -> tuple:
     """:func:`choose` among the removals whose gain over removing nothing (the key
     ``baseline``: ``()``, or the rows every proposal removes) exceeds ``bound`` standard errors
-    (default :func:`significance_bound` at ``level``); removing nothing when none does. The
-    ``baseline_losses`` are the baseline's when it is not among ``losses`` (its re-fit stopped
-    early)."""
+    (default :func:`significance_bound` at ``level``; with the re-fits' ``lottery`` variance,
+    :func:`comparison_error`); removing nothing when none does. The ``baseline_losses`` are
+    the baseline's when it is not among ``losses`` (its re-fit stopped early)."""
     none = losses[baseline] if baseline_losses is None else baseline_losses
     bound = significance_bound(len(losses) - 1, level) if bound is None else bound
     earned = {}
     for key, values in losses.items():
         gain = none - values
-        if key == baseline or gain.mean() > bound * standard_error(gain, clusters):
+        if key == baseline or gain.mean() > bound * comparison_error(gain, clusters, lottery):
             earned[key] = values
-    return choose(earned, removed, clusters) if earned else baseline
+    return choose(earned, removed, clusters, lottery) if earned else baseline
 
 
 def _rough_kept(rough: np.ndarray | None, removed: np.ndarray, episodes) -> dict:
@@ -739,8 +806,10 @@ class Round:
     ``misfit_squared`` with its ``kinematic_scale`` and ``sides``' z and tolerance, the
     proposals whose re-fits ``stopped``
     early (:func:`refit_proposals`; their losses are those at the pause), ``temporal``'s
-    ``lag_shift``, and the proposal first chosen with the one ``put_back`` made of it (None
-    when no row went back)."""
+    ``lag_shift``, the proposal first chosen with the one ``put_back`` made of it (None
+    when no row went back), and the re-fits' ``lottery`` variance (:func:`lottery_variance`)
+    with the first round's placebos' mean ``placebo_gains`` over removing nothing and their
+    ``placebo_sizes`` (rows beyond the settled) behind it."""
 
     rows: np.ndarray
     scores: dict
@@ -760,6 +829,9 @@ class Round:
     kinematic_scale: float = 1.0
     sides: tuple[np.ndarray, float] | None = None
     put_back: tuple[tuple, tuple] | None = None
+    lottery: float = 0.0
+    placebo_gains: tuple[float, ...] = ()
+    placebo_sizes: tuple[int, ...] = ()
 
     @property
     def n_put_back(self) -> int:
@@ -825,11 +897,15 @@ def choice_round(
     reused: dict | None = None,
     label: str = "choosing the detector (re-fits)",
     knee: float | None = None,
+    lottery: float | None = None,
 ) -> Round:
     """One choice (module docstring, steps 2-4) on the training ``rows`` (sorted) of ``train``,
     the policy ``policy`` derived on them; with what an earlier round found ``reused``
     (:meth:`Round.reused`) a later round, chosen by :func:`choose_gated`; the re-fits judged
-    by :func:`criterion_losses` with ``knee`` (the first round's :func:`criterion_knee`)."""
+    by :func:`criterion_losses` with ``knee`` (the first round's :func:`criterion_knee`). Every
+    comparison counts the re-fits' ``lottery`` variance (a later round's: the first round's),
+    or, when None, the :func:`lottery_variance` of ``options.placebos`` re-fits without random
+    rows (:func:`placebo_masks`)."""
     demos = train.subset(rows)
     scores = candidate_scores(policy, demos, anchor, options, seed, quiet,
                               validation if options.outlier_rule == "teacher" else None,
@@ -852,14 +928,31 @@ def choice_round(
     clusters = validation_clusters(validation)
 
     baseline = next(iter(masks))  # removing nothing, or only what the views contradict
+    gains, sizes = (), ()
+    if lottery is None:
+        nothing = masks[baseline]
+        sizes = [int((m & ~nothing).sum()) for key, m in masks.items() if key != baseline]
+        codes = moments(demos)
+        units = labels if labels is not None else codes
+        placebos = placebo_masks(sizes, nothing, units, options.placebos, seed)
+        sizes = tuple(int((m & ~nothing).sum()) for m in placebos)
+        if placebos:
+            with progress_bar("re-fits without random rows (placebos)",
+                              len(placebos), quiet) as bar:
+                placebo_losses, _, _ = refit_proposals(
+                    policy, demos, placebos, validation, replace(options, race_bound=None),
+                    done=bar.advance, knee=knee)
+            gains = tuple(float((losses[baseline] - p).mean()) for p in placebo_losses)
+            lottery = lottery_variance(losses[baseline], placebo_losses, clusters)
+        lottery = lottery or 0.0
 
     def pick() -> tuple:
         if reused is None and options.gain_bound is None:
-            return choose(finished, removed, clusters)
+            return choose(finished, removed, clusters, lottery)
         # a later round's bound counts every proposal looked at, stopped early or not
         bound = options.gain_bound if reused is None else significance_bound(len(masks) - 1)
         return choose_gated(finished, removed, clusters, bound=bound, baseline=baseline,
-                            baseline_losses=losses[baseline])
+                            baseline_losses=losses[baseline], lottery=lottery)
 
     chosen = pick()
     models = dict(zip(masks, models, strict=True))
@@ -885,7 +978,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     return Round(rows, dict(scores), proposals, masks, losses, models[chosen], chosen, name,
                  alpha, settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides,
-                 put_back)
+                 put_back, lottery, gains, sizes)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -976,6 +1069,7 @@ def auto(
         rounds.append(choice_round(
             refitted, train, kept, anchor, validation, options, seed, quiet,
             last.reused(kept), f"round {len(rounds) + 1}: choosing again (re-fits)", knee,
+            rounds[0].lottery,
         ))
     removing = [r for r in rounds if r.name != "none"]
     final = removing[-1] if removing else rounds[0]
@@ -1012,8 +1106,12 @@ def auto(
         "criterion": options.criterion,
         "criterion_knee": knee,
         "gain_bound": options.gain_bound,
+        "lottery_sd": float(np.sqrt(rounds[0].lottery)),
+        "placebo_gains": list(rounds[0].placebo_gains),
+        "placebo_sizes": list(rounds[0].placebo_sizes),
         "view_losses": options.view_losses if moments(train) is not None else None,
         "refits": sum(len(r.masks) for r in rounds),
+        "placebo_refits": len(rounds[0].placebo_sizes),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
         "n_put_back": sum(r.n_put_back for r in rounds),
         "put_back": options.put_back,
