@@ -1,5 +1,5 @@
 """How far re-fits without random rows move `auto`'s validation loss, in the standard errors its
-choice uses: per clean generated set (regime, camera views), re-fits without random rows (1 % and
+choice uses: per clean generated set (regime, camera views), re-fits without random rows (one, 1 % and
 4 %), random moments (4 %, with views) and random whole episodes (4 %), each against the re-fit
 removing nothing, the gain's mean over the validation rows divided by its paired, clustered
 standard error. Were that error the whole noise, the gains would spread by 1 and pass 2 about
@@ -34,10 +34,10 @@ def random_removals(train, count: int, rng: np.random.Generator) -> list[tuple[s
     """(kind, mask) of ``count`` removals of each kind of random unit."""
     n = len(train)
     out = []
-    for share, name in ((0.04, "rows 4 %"), (0.01, "rows 1 %")):
+    for size, name in ((int(0.04 * n), "rows 4 %"), (int(0.01 * n), "rows 1 %"), (1, "one row")):
         for _ in range(count):
             mask = np.zeros(n, dtype=bool)
-            mask[rng.choice(n, max(1, int(share * n)), replace=False)] = True
+            mask[rng.choice(n, max(1, size), replace=False)] = True
             out.append((name, mask))
     units = [("episodes 4 %", train.episodes)]
     codes = moments(train)

@@ -430,13 +430,14 @@ def test_clean_says_what_auto_chose_and_the_held_out_losses_behind_it(tmp_path):
     scoring = ranked[0] if ranked else detector
     assert detector != "to" and f"{scoring} scores: negative proportion" in some.output
     assert "  validation loss, mean log(1 + L / " in some.output
-    # The placebo re-fits say how far random removals moved the held-out loss; none, no line.
-    assert "8 re-fits without " in some.output and " random rows changed the validation" in (
-        some.output)
-    unset = run("clean", tmp_path / "bad.csv", tmp_path / "bad_ref.csv", "--policy", "linear",
-                "--seed", "1", "--placebos", "0", "--out", tmp_path / "out0.csv")
-    assert unset.exit_code == 0, unset.output
-    assert "random rows changed" not in unset.output and "lottery" not in unset.output
+    # Asked for, the placebo re-fits say how far random removals moved the held-out loss; by
+    # default there are none, and no line.
+    assert "random rows changed" not in some.output and "lottery" not in some.output
+    placed = run("clean", tmp_path / "bad.csv", tmp_path / "bad_ref.csv", "--policy", "linear",
+                 "--seed", "1", "--placebos", "8", "--out", tmp_path / "out8.csv")
+    assert placed.exit_code == 0, placed.output
+    assert "  8 re-fits without " in placed.output and " random rows changed the validation" in (
+        placed.output)
     refused = run("clean", tmp_path / "bad.csv", tmp_path / "bad_ref.csv", "--policy",
                   "linear", "--placebos", "-1", "--out", tmp_path / "out1.csv")
     assert refused.exit_code == 2 and not (tmp_path / "out1.csv").exists()

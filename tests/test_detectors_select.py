@@ -475,8 +475,7 @@ def test_put_back_returns_the_rows_the_model_gets_right_and_never_the_misleading
 def test_auto_puts_back_what_its_re_fit_gets_right_and_algorithm1_removes_the_rest():
     train, ref, bad = make_sets(n_train=300, n_ref=120, bad_frac=0.1, seed=6)
     policy, _ = fit_policy(train, "mlp", seed=2)
-    # Without placebos: their lottery takes a smaller choice here, of which none goes back.
-    options = AutoOptions(rounds=1, criterion="squared", placebos=0)
+    options = AutoOptions(rounds=1, criterion="squared")
     once = auto(policy, train, ref, options, seed=2)
     back = auto(policy, train, ref, replace(options, put_back=0.9), seed=2)
     d = back.diagnostics

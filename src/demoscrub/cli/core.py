@@ -207,8 +207,8 @@ def influence_options(f):
         type=click.IntRange(min=0),
         default=None,
         help="--detector auto: re-fits without random rows beside the first round's proposals; "
-        "how far they move the held-out loss by chance counts in every comparison of the "
-        "choice (default 8; 0: none, docs/detectors.md).",
+        "how far chance moves their held-out loss counts in every comparison of the choice "
+        "(default 0: none; 8 was measured, docs/detectors.md).",
     )(f)
     f = click.option(
         "--rounds",

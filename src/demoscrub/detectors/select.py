@@ -65,7 +65,11 @@ nothing fitted to any benchmark:
    the evidence allows. The error is clustered by validation episode when there are enough of
    them: the frames of one episode err together, and on the benchmark's small clean
    ``sessions`` set (seed 0) a re-fit without 2 random demonstrations moved the validation loss
-   by 1-3 row-level standard errors.
+   by 1-3 row-level standard errors. With ``placebos`` (on request) every such error also
+   counts the re-fits' lottery: the first round re-fits that many removals of random rows (of
+   sizes spread over the proposals'), and the spread of their gains over removing nothing beyond
+   their sampling error (:func:`lottery_variance`) is added, for each of the two re-fits
+   compared, to the variance of every paired difference (:func:`comparison_error`).
 5. A policy derived with many misleading demonstrations fits some of them well (a network
    memorises them), so one choice finds only part of them. While a choice removes something,
    and up to ``rounds`` rounds (3 by default), the choice is made again on the rows it keeps,
@@ -192,15 +196,19 @@ RACE_BOUND = 4.0
 #: 0.93 % (``mocap``), precision at 8 % rose 0.70 -> 0.81 and 0.66 -> 0.72, and the test PCR
 #: stayed (29.05 against 28.82, 6.00 against 6.02; benchmarks/README.md, session 17).
 GAIN_BOUND = 2.0
-#: Re-fits without random rows (placebos) in the first round, beside the proposals. Which rows go
-#: and where the optimiser stops (each re-fit ends short of its minimum, on a path the removal
-#: changes) move a re-fit's validation loss by chance, and the validation rows' spread does not
-#: show it: on the benchmark's small clean ``mocap`` sets, one view and 23, re-fits without 1-4 %
-#: random rows beat removing nothing by more than 2 of those standard errors 6-17 % of the time
-#: (their gains spread by 1.5-1.7 standard errors where the rows' spread expects 1), on
-#: ``sessions`` never (1.0-1.15; benchmarks/README.md, session 19). The spread of the placebos'
-#: gains beyond their sampling error is the re-fits' lottery variance (:func:`lottery_variance`),
-#: which every comparison of the choice counts (:func:`comparison_error`).
+#: Re-fits without random rows (placebos) in the first round, beside the proposals, when asked
+#: for (``AutoOptions.placebos``; this many by ``--placebos`` in the docs' examples). Which rows go
+#: move a re-fit's validation loss by chance, and the paired standard error of one re-fit against
+#: another does not show it: on the benchmark's small clean ``mocap`` sets, re-fits without 1-4 %
+#: random rows, moments or episodes beat removing nothing by gains that spread by 1.4-1.9 of
+#: those standard errors with one view and 1.6-2.7 with 23 (beyond 2 in up to 8 % and 38 % of
+#: them), where the rows' spread expects 1; on ``sessions`` by 0.85-1.16, never beyond 2
+#: (``benchmarks/placebo_null.py``). The spread of the placebos' gains beyond their sampling
+#: error, the re-fits' lottery (:func:`lottery_variance`), then counts in every comparison of the
+#: choice (:func:`comparison_error`). Measured and not taken by default (benchmarks/README.md,
+#: session 19): on real motion it kept clean sets cleaner and raised the precision of removal,
+#: and left more errors in; with errors present, which of them a random removal takes moves its
+#: loss too, so the lottery grows with the errors' share.
 PLACEBOS = 8
 #: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
 #: mostly; beyond it every re-fit runs to the end without a pause.
@@ -228,8 +236,8 @@ class AutoOptions:
     which a first round's removal must beat removing nothing on the validation rows
     (:func:`choose_gated`; None: :func:`choose` alone, the one-standard-error rule), the
     ``view_losses`` of the loss candidates (:data:`VIEW_LOSSES`) and the first round's
-    ``placebos``, re-fits without random rows that calibrate the standard errors
-    (:func:`placebo_masks`; 0: none, every factor 1, through session 18)."""
+    ``placebos``, re-fits without random rows whose spread counts in every comparison
+    (:func:`placebo_masks`, :data:`PLACEBOS`; 0, the default: none)."""
 
     candidates: tuple[str, ...] = DEFAULT_CANDIDATES
     alphas: tuple[float, ...] = (0.05, 0.10, 0.20)
@@ -248,7 +256,7 @@ class AutoOptions:
     put_back: float | None = None
     gain_bound: float | None = GAIN_BOUND
     view_losses: str = "moment"
-    placebos: int = PLACEBOS
+    placebos: int = 0
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
