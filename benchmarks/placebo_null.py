@@ -1,7 +1,7 @@
 """How far re-fits without random rows move `auto`'s validation loss, in the standard errors its
-choice uses: per clean generated set (regime, camera views), re-fits without random rows (one, 1 % and
-4 %), random moments (4 %, with views) and random whole episodes (4 %), each against the re-fit
-removing nothing, the gain's mean over the validation rows divided by its paired, clustered
+choice uses: per clean generated set (regime, camera views), re-fits without random rows (one,
+1 % and 4 %), random moments (4 %, with views) and random whole episodes (4 %), each against the
+re-fit removing nothing, the gain's mean over the validation rows divided by its paired, clustered
 standard error. Were that error the whole noise, the gains would spread by 1 and pass 2 about
 2 % of the time; what they do is the re-fits' lottery (``select.lottery_variance``). Test data is
 not read.
