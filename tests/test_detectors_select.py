@@ -255,6 +255,11 @@ def test_placebos_remove_random_whole_units_of_the_proposals_sizes_beyond_the_se
     two = placebo_masks(sizes, settled, None, 2, seed=0)
     assert [int((m & ~settled).sum()) for m in two] == [5, 120]
     assert placebo_masks([], settled, None, 4, seed=0) == []
+    # From a pool (the rows no proposal removes) only; at least one of its units stays.
+    pool = units >= 20
+    pooled = placebo_masks([10, 300], settled, units, 2, seed=1, pool=pool)
+    assert all(not (m & ~settled & ~pool).any() for m in pooled)
+    assert int((pooled[1] & ~settled).sum()) == pool.sum() - 4
 
 
 def test_auto_counts_the_placebos_lottery_and_without_placebos_none():

@@ -642,12 +642,15 @@ def standard_error(difference: np.ndarray, clusters: np.ndarray | None) -> float
 
 
 def placebo_masks(
-    sizes: list[int], settled: np.ndarray, units: np.ndarray | None, count: int, seed: int
+    sizes: list[int], settled: np.ndarray, units: np.ndarray | None, count: int, seed: int,
+    pool: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """``count`` removals of random rows beyond the ``settled`` ones (which each removes too), of
     sizes spread evenly over the proposals' ``sizes`` (rows removed beyond the settled), by
-    whole ``units`` (moments or groups; rows when None): seeded by ``seed``. None for no sizes."""
-    free = np.flatnonzero(~settled)
+    whole ``units`` (moments or groups; rows when None), drawn from the ``pool`` rows (all when
+    None; at least one unit of it left): seeded by ``seed``. None for no sizes."""
+    eligible = ~settled if pool is None else ~settled & pool
+    free = np.flatnonzero(eligible)
     if not sizes or count < 1 or len(free) < 2:
         return []
     ordered = np.sort(sizes)
@@ -942,7 +945,10 @@ def choice_round(
         sizes = [int((m & ~nothing).sum()) for key, m in masks.items() if key != baseline]
         codes = moments(demos)
         units = labels if labels is not None else codes
-        placebos = placebo_masks(sizes, nothing, units, options.placebos, seed)
+        # Drawn from the rows no proposal removes: what the candidates take for correct, so that
+        # the placebos' spread is that of removing correct rows, not of how many errors they hit.
+        pool = ~np.logical_or.reduce(list(masks.values()))
+        placebos = placebo_masks(sizes, nothing, units, options.placebos, seed, pool)
         sizes = tuple(int((m & ~nothing).sum()) for m in placebos)
         if placebos:
             with progress_bar("re-fits without random rows (placebos)",
