@@ -196,19 +196,21 @@ RACE_BOUND = 4.0
 #: 0.93 % (``mocap``), precision at 8 % rose 0.70 -> 0.81 and 0.66 -> 0.72, and the test PCR
 #: stayed (29.05 against 28.82, 6.00 against 6.02; benchmarks/README.md, session 17).
 GAIN_BOUND = 2.0
-#: Re-fits without random rows (placebos) in the first round, beside the proposals, when asked
-#: for (``AutoOptions.placebos``; this many by ``--placebos`` in the docs' examples). Which rows go
-#: move a re-fit's validation loss by chance, and the paired standard error of one re-fit against
-#: another does not show it: on the benchmark's small clean ``mocap`` sets, re-fits without 1-4 %
-#: random rows, moments or episodes beat removing nothing by gains that spread by 1.4-1.9 of
-#: those standard errors with one view and 1.6-2.7 with 23 (beyond 2 in up to 8 % and 38 % of
-#: them), where the rows' spread expects 1; on ``sessions`` by 0.85-1.16, never beyond 2
+#: How many re-fits without random rows (placebos) the first round was measured with, beside the
+#: proposals (``AutoOptions.placebos``, 0 by default: none). Which rows go moves a re-fit's
+#: validation loss by chance, and the paired standard error of one re-fit against another does
+#: not show it: on the benchmark's small clean ``mocap`` sets, re-fits without one random row or
+#: 1-4 % of the rows, moments or episodes beat removing nothing by gains that spread by 1.7-1.9 of
+#: those standard errors with one view and 1.6-2.7 with 23 (beyond 2 in up to 1 of 12 and 3 of 8
+#: of them), where the rows' spread expects 1; on ``sessions`` by 0.85-1.16, never beyond 2
 #: (``benchmarks/placebo_null.py``). The spread of the placebos' gains beyond their sampling
 #: error, the re-fits' lottery (:func:`lottery_variance`), then counts in every comparison of the
-#: choice (:func:`comparison_error`). Measured and not taken by default (benchmarks/README.md,
-#: session 19): on real motion it kept clean sets cleaner and raised the precision of removal,
-#: and left more errors in; with errors present, which of them a random removal takes moves its
-#: loss too, so the lottery grows with the errors' share.
+#: choice (:func:`comparison_error`). The placebos are drawn from the rows no proposal removes:
+#: drawn from every row, which errors a random removal takes moved its gain too, the lottery grew
+#: with the errors' share and shut out real removals. Measured on the one-view ``mocap`` sets
+#: (clean sets lose 1.30 -> 0.14 %, precision at 8 % 0.69 -> 0.72, the PCR gap over all sets 0.76
+#: -> 0.87, recall at 32 % 0.73 -> 0.66), not yet on ``sessions`` nor 23 views, so not the default
+#: (benchmarks/README.md, session 19).
 PLACEBOS = 8
 #: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
 #: mostly; beyond it every re-fit runs to the end without a pause.
