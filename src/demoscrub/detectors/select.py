@@ -209,8 +209,9 @@ GAIN_BOUND = 2.0
 #: drawn from every row, which errors a random removal takes moved its gain too, the lottery grew
 #: with the errors' share and shut out real removals. Measured on the one-view ``mocap`` sets
 #: (clean sets lose 1.30 -> 0.14 %, precision at 8 % 0.69 -> 0.72, the PCR gap over all sets 0.76
-#: -> 0.87, recall at 32 % 0.73 -> 0.66), not yet on ``sessions`` nor 23 views, so not the default
-#: (benchmarks/README.md, session 19).
+#: -> 0.87, recall at 32 % 0.73 -> 0.66); not the default, as on ``sessions`` it stopped the
+#: second round of the 32 % glitch set, which found 40 more (PCR 28.7 -> 19.2; benchmarks/README.md,
+#: session 19).
 PLACEBOS = 8
 #: The most memory (bytes) the paused re-fits of one round may hold, their L-BFGS histories
 #: mostly; beyond it every re-fit runs to the end without a pause.
