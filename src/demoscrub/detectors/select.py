@@ -67,9 +67,10 @@ nothing fitted to any benchmark:
    ``sessions`` set (seed 0) a re-fit without 2 random demonstrations moved the validation loss
    by 1-3 row-level standard errors. With ``placebos`` (on request) every such error also
    counts the re-fits' lottery: the first round re-fits that many removals of random rows (of
-   sizes spread over the proposals'), and the spread of their gains over removing nothing beyond
-   their sampling error (:func:`lottery_variance`) is added, for each of the two re-fits
-   compared, to the variance of every paired difference (:func:`comparison_error`).
+   sizes spread over the proposals', drawn from the rows no proposal removes), and the spread
+   of their gains over removing nothing beyond their sampling error (:func:`lottery_variance`)
+   is added, for each of the two re-fits compared, to the variance of every paired difference
+   (:func:`comparison_error`).
 5. A policy derived with many misleading demonstrations fits some of them well (a network
    memorises them), so one choice finds only part of them. While a choice removes something,
    and up to ``rounds`` rounds (3 by default), the choice is made again on the rows it keeps,
@@ -899,6 +900,37 @@ class Round:
         }
 
 
+def placebo_lottery(
+    policy: TrainedPolicy, demos: DemoSet, masks: dict[tuple, np.ndarray],
+    baseline: np.ndarray, labels: np.ndarray | None, validation: DemoSet,
+    options: AutoOptions, seed: int, quiet: bool, knee: float | None,
+) -> tuple[float, tuple[float, ...], tuple[int, ...]]:
+    """The re-fits' lottery variance (:func:`lottery_variance`; 0 without placebos) from
+    ``options.placebos`` re-fits without random rows (:func:`placebo_masks`: whole groups by
+    ``labels``, else moments, drawn from the rows no proposal of ``masks`` removes, the first
+    of which is the baseline, whose re-fit's validation losses are ``baseline``), with the
+    placebos' mean gains over the baseline and their sizes beyond it."""
+    if not options.placebos or len(masks) < 2:
+        return 0.0, (), ()
+    nothing, *proposed = masks.values()
+    # Drawn from the rows no proposal removes: what the candidates take for correct, so that the
+    # placebos' spread is that of removing correct rows, not of how many errors they hit.
+    pool = ~np.logical_or.reduce(proposed)
+    placebos = placebo_masks([int((m & ~nothing).sum()) for m in proposed], nothing,
+                             labels if labels is not None else moments(demos),
+                             options.placebos, seed, pool)
+    if not placebos:
+        return 0.0, (), ()
+    with progress_bar("re-fits without random rows (placebos)", len(placebos), quiet) as bar:
+        placebo_losses, _, _ = refit_proposals(policy, demos, placebos, validation,
+                                               replace(options, race_bound=None),
+                                               done=bar.advance, knee=knee)
+    gains = tuple(float((baseline - p).mean()) for p in placebo_losses)
+    sizes = tuple(int((m & ~nothing).sum()) for m in placebos)
+    return (lottery_variance(baseline, placebo_losses, validation_clusters(validation)),
+            gains, sizes)
+
+
 def choice_round(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -944,24 +976,8 @@ def choice_round(
     baseline = next(iter(masks))  # removing nothing, or only what the views contradict
     gains, sizes = (), ()
     if lottery is None:
-        nothing = masks[baseline]
-        sizes = [int((m & ~nothing).sum()) for key, m in masks.items() if key != baseline]
-        codes = moments(demos)
-        units = labels if labels is not None else codes
-        # Drawn from the rows no proposal removes: what the candidates take for correct, so that
-        # the placebos' spread is that of removing correct rows, not of how many errors they hit.
-        pool = ~np.logical_or.reduce(list(masks.values()))
-        placebos = placebo_masks(sizes, nothing, units, options.placebos, seed, pool)
-        sizes = tuple(int((m & ~nothing).sum()) for m in placebos)
-        if placebos:
-            with progress_bar("re-fits without random rows (placebos)",
-                              len(placebos), quiet) as bar:
-                placebo_losses, _, _ = refit_proposals(
-                    policy, demos, placebos, validation, replace(options, race_bound=None),
-                    done=bar.advance, knee=knee)
-            gains = tuple(float((losses[baseline] - p).mean()) for p in placebo_losses)
-            lottery = lottery_variance(losses[baseline], placebo_losses, clusters)
-        lottery = lottery or 0.0
+        lottery, gains, sizes = placebo_lottery(policy, demos, masks, losses[baseline], labels,
+                                                validation, options, seed, quiet, knee)
 
     def pick() -> tuple:
         if reused is None and options.gain_bound is None:
