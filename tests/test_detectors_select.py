@@ -222,6 +222,23 @@ def test_the_re_fits_lottery_counts_in_the_gate_and_the_one_standard_error_rule(
     assert choose(behind, rows, lottery=0.7 * error**2) == (1,)  # sqrt(2.4) > 1.5
 
 
+def test_a_later_round_needs_the_stricter_of_its_bound_and_the_lottery_bound():
+    none = np.full(100, 5.0)
+    gain = gain_of(3.5)
+    error = standard_error(gain, None)
+    losses = {(): none, (7,): none - gain}
+    removed = {(): 0, (7,): 1}
+    lottery = 0.5 * error**2  # the lottery widens the error sqrt(2) times: 2 x 1.41 = 2.83 < 3.5
+    # 3.5 errors fail 3 x 1.41 = 4.24 with the lottery in the later round's bound ...
+    assert choose_gated(losses, removed, bound=3.0, lottery=lottery) == ()
+    # ... and pass the stricter of 3 errors and 2 x 1.41: 3 alone, 2.83 with the lottery.
+    assert choose_gated(losses, removed, bound=3.0, lottery=lottery, lottery_bound=2.0) == (7,)
+    # Where the lottery bound is the stricter it decides: 2 x sqrt(1 + 2 x 2) = 4.47 > 3.5.
+    assert choose_gated(losses, removed, bound=3.0, lottery=2.0 * error**2,
+                        lottery_bound=2.0) == ()
+    assert choose_gated(losses, removed, bound=4.0, lottery=0.0, lottery_bound=2.0) == ()
+
+
 def test_the_lottery_is_the_placebos_spread_of_gains_beyond_their_sampling_error():
     none = np.full(100, 5.0)
     # Gains without spread over the rows: no sampling error, the lottery is their variance.

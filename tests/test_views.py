@@ -460,5 +460,34 @@ def test_the_view_losses_offered_are_the_ones_auto_knows():
     from demoscrub.detectors.select import VIEW_LOSSES
 
     for name in ("clean", "influence", "review"):
-        option = next(p for p in cli.commands[name].params if p.name == "view_losses")
-        assert tuple(option.type.choices) == VIEW_LOSSES, name
+        for field in ("view_losses", "view_misfits"):
+            option = next(p for p in cli.commands[name].params if p.name == field)
+            assert tuple(option.type.choices) == VIEW_LOSSES, (name, field)
+
+
+def test_the_kinematic_candidates_can_judge_a_moments_median_misfit(filmed):
+    """``view_misfits="moment"``: every view of a moment gets the tolerance less its views'
+    median squared misfit, so a mirrored moment (all views) is flagged and one swapped view is
+    not; ``sides`` and the per-view misfits are the same either way."""
+    bench = filmed[1]
+    demos, kind = bench.corrupted[0.32], bench.labels[0.32]["kind"].to_numpy()
+    policy, _ = fit_policy(demos, "linear")
+    by_view = candidate_scores(policy, demos, bench.reference, AutoOptions(), 0, True)
+    by_moment = candidate_scores(policy, demos, bench.reference,
+                                 AutoOptions(view_misfits="moment"), 0, True)
+    np.testing.assert_array_equal(by_view.misfit_squared, by_moment.misfit_squared)
+    np.testing.assert_array_equal(by_view["sides"], by_moment["sides"])
+    codes = moments(demos)
+    tolerance = by_moment["kinematic"] + moment_median(by_moment.misfit_squared, codes)
+    np.testing.assert_allclose(tolerance, tolerance[0])
+    swap, mirror = kind == "swap", kind == "mirror"
+    assert (by_view["kinematic"][swap] < 0).mean() > 0.5  # one swapped view of three
+    assert (by_moment["kinematic"][swap] < 0).mean() < 0.2
+    correct = kind == ""
+    # A mirrored moment is as visible in its views' median as in each view ...
+    assert (by_moment["kinematic"][mirror] < 0).mean() >= (by_view["kinematic"][mirror] < 0).mean()
+    assert (by_moment["kinematic"][mirror] < 0).mean() > 0.7
+    # ... and the moment's median flags fewer correct views than each view's own misfit does.
+    assert (by_moment["kinematic"][correct] < 0).sum() < (by_view["kinematic"][correct] < 0).sum()
+    with pytest.raises(DemoscrubError, match="view misfits 'camera'.*moment, row"):
+        AutoOptions(view_misfits="camera")

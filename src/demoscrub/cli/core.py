@@ -203,6 +203,14 @@ def influence_options(f):
         "each view's own loss (docs/detectors.md).",
     )(f)
     f = click.option(
+        "--view-misfits",
+        type=click.Choice(("moment", "row")),  # select.VIEW_LOSSES (imported late)
+        default=None,
+        help="--detector auto, with camera views of a moment: what its kinematic candidates "
+        "judge; moment: the median misfit of the moment's views to the action they share; "
+        "row (default): each view's own (docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--placebos",
         type=click.IntRange(min=0),
         default=None,
@@ -237,6 +245,7 @@ DETECTOR_OPTIONS = {
     "put_back": "put_back",
     "gain_bound": "gain_bound",
     "view_losses": "view_losses",
+    "view_misfits": "view_misfits",
     "placebos": "placebos",
     "rounds": "rounds",
 }
@@ -508,6 +517,7 @@ def influence(
     put_back,
     gain_bound,
     view_losses,
+    view_misfits,
     placebos,
     rounds,
     seed,
@@ -758,6 +768,7 @@ def clean(
     put_back,
     gain_bound,
     view_losses,
+    view_misfits,
     placebos,
     rounds,
     seed,
@@ -941,6 +952,9 @@ def _choice_lines(d: dict) -> list[str]:
     if d.get("view_losses") == "moment":
         lines.append("  the loss candidates judged each moment's median loss over its camera "
                      "views (the action they share): a view the policy cannot read is kept")
+    if d.get("view_misfits") == "moment":
+        lines.append("  the kinematic candidates judged each moment's median misfit over its "
+                     "camera views to the action they share")
     lines += [
         f"  {measure}: removing nothing{beyond} {none['validation_loss']:.6g}, best "
         f"{best['validation_loss']:.6g} ({best['detector']} at alpha {best['alpha']:g}, "

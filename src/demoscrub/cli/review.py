@@ -150,6 +150,7 @@ def review(
     put_back,
     gain_bound,
     view_losses,
+    view_misfits,
     placebos,
     rounds,
     seed,

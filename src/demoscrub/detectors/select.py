@@ -79,6 +79,9 @@ nothing fitted to any benchmark:
    it must beat removing nothing more beyond chance (:func:`choose_gated`: by the one-sided
    Bonferroni bound over its proposals); a clean set, or one whose errors are gone, stops there
    with probability at least 0.95. A first round that removes nothing costs no second one.
+   With placebos a later round needs the stricter of that bound (sampling error alone) and the
+   first round's (with the lottery), not both at once: their product had stopped second rounds
+   that found 40 more glitches on the ``sessions`` set at 32 % (benchmarks/README.md).
 
 :func:`choose_gated` and :func:`choose_confirmed` are stricter rules, judged against this one by
 ``benchmarks/auto_choice.py`` and not taken: they keep clean sets cleaner and give up part of the
@@ -160,7 +163,8 @@ WIDENED = (
 #: keeps the chi-square rule alone (``auto`` through session 9).
 OUTLIER_RULES = ("teacher", "gaussian")
 #: What the loss candidates judge where camera views record each moment: ``moment``, the median
-#: of the losses of its views (the action the moment shares); ``row``, each view's own.
+#: of the losses of its views (the action the moment shares); ``row``, each view's own. The
+#: same two for what the kinematic candidates judge (``view_misfits``).
 VIEW_LOSSES = ("moment", "row")
 #: How a proposal's re-fit is judged on the validation part: ``log`` (the default), the mean of
 #: log(1 + L / c) with L each row's mean squared action error and c the median L of theta_hat
@@ -239,7 +243,8 @@ class AutoOptions:
     (:func:`put_back_rows`; None or 0: none do), and the ``gain_bound``: the standard errors by
     which a first round's removal must beat removing nothing on the validation rows
     (:func:`choose_gated`; None: :func:`choose` alone, the one-standard-error rule), the
-    ``view_losses`` of the loss candidates (:data:`VIEW_LOSSES`) and the first round's
+    ``view_losses`` of the loss candidates and the ``view_misfits`` of the kinematic ones
+    (:data:`VIEW_LOSSES`) and the first round's
     ``placebos``, re-fits without random rows whose spread counts in every comparison
     (:func:`placebo_masks`, :data:`PLACEBOS`; 0, the default: none)."""
 
@@ -261,6 +266,7 @@ class AutoOptions:
     gain_bound: float | None = GAIN_BOUND
     view_losses: str = "moment"
     placebos: int = 0
+    view_misfits: str = "row"
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -270,9 +276,10 @@ class AutoOptions:
             if rule not in OUTLIER_RULES:
                 raise DemoscrubError(f"unknown {kind} rule {rule!r}; expected one of "
                                      f"{', '.join(OUTLIER_RULES)}")
-        if self.view_losses not in VIEW_LOSSES:
-            raise DemoscrubError(f"unknown view losses {self.view_losses!r}; expected one of "
-                                 f"{', '.join(VIEW_LOSSES)}")
+        for kind, rule in (("losses", self.view_losses), ("misfits", self.view_misfits)):
+            if rule not in VIEW_LOSSES:
+                raise DemoscrubError(f"unknown view {kind} {rule!r}; expected one of "
+                                     f"{', '.join(VIEW_LOSSES)}")
         if self.criterion not in CRITERIA:
             raise DemoscrubError(f"unknown criterion {self.criterion!r}; expected one of "
                                  f"{', '.join(CRITERIA)}")
@@ -428,7 +435,9 @@ def candidate_scores(
     of its tolerance to the tail of the teacher's own misfits (every reference row: anchor and
     validation), ``kinematic_scale``, and ``sides``' z of the rows with its tolerance (from
     every reference row). Where moments have camera views and ``options.view_losses`` is
-    ``"moment"``, every loss candidate judges each row by its moment's median loss."""
+    ``"moment"``, every loss candidate judges each row by its moment's median loss; with
+    ``options.view_misfits`` ``"moment"`` the kinematic candidates its median squared misfit
+    (``sides`` stays with each view: a swap is one image's)."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
     scale = 1.0 if not widen else (
@@ -465,7 +474,9 @@ def candidate_scores(
         if kinematic_scale is None:
             kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
                                else 1.0)
-        kinematic, tolerance = scores_of_misfit(misfit_squared, kinematic_scale)
+        judged = (misfit_squared if codes is None or options.view_misfits == "row"
+                  else moment_median(misfit_squared, codes))
+        kinematic, tolerance = scores_of_misfit(judged, kinematic_scale)
         if {"sides", "sides+cv"} & set(options.candidates):
             if sides is None:
                 ratios = [side_ratios(r.states, r.actions) for r in teacher if applies(r)]
@@ -785,18 +796,26 @@ def choose_gated(
     baseline: tuple = (),
     baseline_losses: np.ndarray | None = None,
     lottery: float = 0.0,
+    lottery_bound: float | None = None,
 ) -> tuple:
     """:func:`choose` among the removals whose gain over removing nothing (the key
     ``baseline``: ``()``, or the rows every proposal removes) exceeds ``bound`` standard errors
     (default :func:`significance_bound` at ``level``; with the re-fits' ``lottery`` variance,
-    :func:`comparison_error`); removing nothing when none does. The ``baseline_losses`` are
-    the baseline's when it is not among ``losses`` (its re-fit stopped early)."""
+    :func:`comparison_error`), or with a ``lottery_bound`` the stricter of ``bound`` errors
+    without the lottery and ``lottery_bound`` errors with it; removing nothing when none does.
+    The ``baseline_losses`` are the baseline's when it is not among ``losses`` (its re-fit
+    stopped early)."""
     none = losses[baseline] if baseline_losses is None else baseline_losses
     bound = significance_bound(len(losses) - 1, level) if bound is None else bound
     earned = {}
     for key, values in losses.items():
         gain = none - values
-        if key == baseline or gain.mean() > bound * comparison_error(gain, clusters, lottery):
+        if lottery_bound is None:
+            needed = bound * comparison_error(gain, clusters, lottery)
+        else:
+            needed = max(bound * comparison_error(gain, clusters),
+                         lottery_bound * comparison_error(gain, clusters, lottery))
+        if key == baseline or gain.mean() > needed:
             earned[key] = values
     return choose(earned, removed, clusters, lottery) if earned else baseline
 
@@ -985,7 +1004,8 @@ def choice_round(
         # a later round's bound counts every proposal looked at, stopped early or not
         bound = options.gain_bound if reused is None else significance_bound(len(masks) - 1)
         return choose_gated(finished, removed, clusters, bound=bound, baseline=baseline,
-                            baseline_losses=losses[baseline], lottery=lottery)
+                            baseline_losses=losses[baseline], lottery=lottery,
+                            lottery_bound=None if reused is None else options.gain_bound)
 
     chosen = pick()
     models = dict(zip(masks, models, strict=True))
@@ -1143,6 +1163,7 @@ def auto(
         "placebo_gains": list(rounds[0].placebo_gains),
         "placebo_sizes": list(rounds[0].placebo_sizes),
         "view_losses": options.view_losses if moments(train) is not None else None,
+        "view_misfits": options.view_misfits if moments(train) is not None else None,
         "refits": sum(len(r.masks) for r in rounds),
         "placebo_refits": len(rounds[0].placebo_sizes),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
