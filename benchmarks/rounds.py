@@ -58,7 +58,7 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
               kinematic_rules=False, without_sides=False, sides_only=False,
               criteria=False, put_back=None, base_options=None, gain_bounds=None,
-              views=1, per_view=False, placebos=None) -> list[dict]:
+              views=1, per_view=False, placebos=None, view_misfits=None) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -74,8 +74,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     list of quantiles): `auto` with ``base_options`` putting back at each; ``gain_bounds`` (a
     list, None for the one-standard-error rule alone): `auto` with ``base_options`` and each
     first-round gain bound; ``placebos`` (a list of counts): `auto` with ``base_options`` and
-    each count of the first round's placebo re-fits. Every moment is seen by ``views``
-    cameras (``per_view``: one-image errors on single views,
+    each count of the first round's placebo re-fits; ``view_misfits`` (a list of
+    ``AutoOptions.view_misfits`` rules): `auto` with ``base_options`` and each. Every moment
+    is seen by ``views`` cameras (``per_view``: one-image errors on single views,
     :func:`~demoscrub.experiments.generator.generate_benchmark`)."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views,
                                per_view=per_view)
@@ -127,6 +128,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     if put_back:
         variants = [(f"put back {q:g}", replace(base_options, put_back=q), base)
                     for q in put_back]
+    if view_misfits:
+        variants = [(f"misfits {v}", replace(base_options, view_misfits=v), base)
+                    for v in view_misfits]
     if placebos is not None:
         variants = [(f"placebos {p}", replace(base_options, placebos=p), base)
                     for p in placebos]
@@ -189,6 +193,8 @@ def main() -> None:
                         "standard errors ('none': the one-standard-error rule alone)")
     parser.add_argument("--placebos", nargs="+", type=int,
                         help="auto (--rounds, --criterion) with each count of placebo re-fits")
+    parser.add_argument("--view-misfits", nargs="+", choices=("row", "moment"),
+                        help="compare these rules of the kinematic candidates with views")
     parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
     parser.add_argument("--per-view", action="store_true",
                         help="one-image errors on single views, the shares counting rows")
@@ -218,6 +224,7 @@ def main() -> None:
                               criteria=args.criteria, put_back=args.put_back,
                               base_options=base_options, views=args.views,
                               per_view=args.per_view, placebos=args.placebos,
+                              view_misfits=args.view_misfits,
                               gain_bounds=None if not args.gain_bounds else [
                                   None if b == "none" else float(b) for b in args.gain_bounds])
     table = pd.DataFrame(rows)
