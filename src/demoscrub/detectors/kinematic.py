@@ -202,8 +202,10 @@ def _jacobian_t(params: torch.Tensor, limbs: torch.Tensor) -> torch.Tensor:
 
 
 #: A fit has settled when a step lowers its cost by at most this share (or the damping is
-#: at its cap): the rest of the iterations would change the misfit by less than that.
-SETTLED = 1e-12
+#: at its cap). 1e-8 instead of 1e-12 (session 20): on the 10,000-row key-joint set the misfits
+#: move by at most 1.3e-6 of themselves, `kinematic`'s removals stay the same at alphas 0.05-0.2,
+#: and the fits take 0.68x the time (benchmarks/kinematic_fit.py); 1e-6 changed the removals.
+SETTLED = 1e-8
 
 
 def _fit(params, limbs, observed, iterations):
