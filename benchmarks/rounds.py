@@ -58,7 +58,8 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
               as_clean=False, stop=False, alphas=None, lag_rules=False,
               kinematic_rules=False, without_sides=False, sides_only=False,
               criteria=False, put_back=None, base_options=None, gain_bounds=None,
-              views=1, per_view=False, placebos=None, view_misfits=None) -> list[dict]:
+              views=1, per_view=False, placebos=None, view_misfits=None,
+              acquit=None) -> list[dict]:
     """Both runs on one set; ``as_clean``: theta_hat derived as `clean` derives it for `auto`
     (float32, no polish), else with `fit_policy`'s default; ``stop``: instead of once against
     rounds, `auto` (``most_rounds``) with theta_hat as `clean` derives it against theta_hat
@@ -75,7 +76,8 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     list, None for the one-standard-error rule alone): `auto` with ``base_options`` and each
     first-round gain bound; ``placebos`` (a list of counts): `auto` with ``base_options`` and
     each count of the first round's placebo re-fits; ``view_misfits`` (a list of
-    ``AutoOptions.view_misfits`` rules): `auto` with ``base_options`` and each. Every moment
+    ``AutoOptions.view_misfits`` rules) and ``acquit`` (``"off"``, ``"on"``): `auto` with
+    ``base_options`` and each. Every moment
     is seen by ``views`` cameras (``per_view``: one-image errors on single views,
     :func:`~demoscrub.experiments.generator.generate_benchmark`)."""
     bench = generate_benchmark(regime, small=small, seed=seed, errors=errors, views=views,
@@ -128,6 +130,9 @@ def study_set(regime, errors, share, seed, policy_name, most_rounds, small=True,
     if put_back:
         variants = [(f"put back {q:g}", replace(base_options, put_back=q), base)
                     for q in put_back]
+    if acquit:
+        variants = [(f"acquit {a}", replace(base_options, acquit=a == "on"), base)
+                    for a in acquit]
     if view_misfits:
         variants = [(f"misfits {v}", replace(base_options, view_misfits=v), base)
                     for v in view_misfits]
@@ -193,6 +198,8 @@ def main() -> None:
                         "standard errors ('none': the one-standard-error rule alone)")
     parser.add_argument("--placebos", nargs="+", type=int,
                         help="auto (--rounds, --criterion) with each count of placebo re-fits")
+    parser.add_argument("--acquit", nargs="+", choices=("off", "on"),
+                        help="compare auto without and with the views' kinematic acquittal")
     parser.add_argument("--view-misfits", nargs="+", choices=("row", "moment"),
                         help="compare these rules of the kinematic candidates with views")
     parser.add_argument("--views", type=int, default=1, help="camera views of each moment")
@@ -224,7 +231,7 @@ def main() -> None:
                               criteria=args.criteria, put_back=args.put_back,
                               base_options=base_options, views=args.views,
                               per_view=args.per_view, placebos=args.placebos,
-                              view_misfits=args.view_misfits,
+                              view_misfits=args.view_misfits, acquit=args.acquit,
                               gain_bounds=None if not args.gain_bounds else [
                                   None if b == "none" else float(b) for b in args.gain_bounds])
     table = pd.DataFrame(rows)

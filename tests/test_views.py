@@ -19,10 +19,12 @@ from demoscrub.detectors.residual import outlier_tolerance
 from demoscrub.detectors.select import (
     CONTRADICTED_REASON,
     AutoOptions,
+    acquit,
     alpha_removing_only,
     auto,
     candidate_scores,
     contradicted_first,
+    kinematic_acquittals,
     removal,
 )
 from demoscrub.detectors.temporal import frame_lags, lag_scores
@@ -491,3 +493,60 @@ def test_the_kinematic_candidates_can_judge_a_moments_median_misfit(filmed):
     assert (by_moment["kinematic"][correct] < 0).sum() < (by_view["kinematic"][correct] < 0).sum()
     with pytest.raises(DemoscrubError, match="view misfits 'camera'.*moment, row"):
         AutoOptions(view_misfits="camera")
+
+
+def test_a_moment_is_acquitted_by_its_views_median_misfit_not_by_one_view():
+    codes = np.repeat(np.arange(40), 3)
+    rng = np.random.default_rng(3)
+    squared = rng.chisquare(12, 120) * 0.01
+    squared[3 * 5] = 50.0  # one view of moment 5 the fit cannot read: its median stays small
+    squared[3 * 9: 3 * 9 + 3] = 50.0  # every view of moment 9: the angles fit none of them
+    acquitted = kinematic_acquittals(squared, codes, 1.0)
+    assert acquitted[3 * 5: 3 * 5 + 3].all()
+    assert not acquitted[3 * 9: 3 * 9 + 3].any()
+    assert acquitted.mean() > 0.9
+    # A wider tolerance acquits at least the same rows.
+    assert (kinematic_acquittals(squared, codes, 1e4) >= acquitted).all()
+    assert kinematic_acquittals(squared, codes, 1e4)[3 * 9]
+    values = np.array([-2.0, -1.0, 0.5, 3.0])
+    np.testing.assert_array_equal(acquit(values, np.array([True, False, True, False])),
+                                  [0.0, -1.0, 0.5, 3.0])
+    assert acquit(values, None) is values
+
+
+def test_the_loss_candidates_flag_no_acquitted_moment_and_the_rest_is_unchanged(filmed):
+    bench = filmed[1]
+    demos, kind = bench.corrupted[0.32], bench.labels[0.32]["kind"].to_numpy()
+    policy, _ = fit_policy(demos, "linear")
+    on = candidate_scores(policy, demos, bench.reference, AutoOptions(), 0, True)
+    off = candidate_scores(policy, demos, bench.reference, AutoOptions(acquit=False), 0, True)
+    assert off.acquitted is None and on.acquitted is not None
+    np.testing.assert_array_equal(on.acquitted, kinematic_acquittals(
+        on.misfit_squared, moments(demos), on.kinematic_scale))
+    assert on.acquitted[kind == ""].mean() > 0.8
+    assert on.acquitted[kind == "mirror"].mean() < 0.3  # the angles fit none of the views
+    judged = 0
+    for name in on:
+        if name in ("residual", "refit-residual", "cv-residual", "cv-moment"):  # a loss alone
+            assert not (on[name][on.acquitted] < 0).any(), name
+            judged += int((off[name][on.acquitted] < 0).sum())
+        if "+" in name or name in ("residual", "refit-residual", "cv-residual", "cv-moment",
+                                   "cv-combined"):
+            # A combination's loss part is acquitted; its other part still judges the row.
+            assert (on[name] >= off[name]).all(), name
+            np.testing.assert_array_equal(on[name][~on.acquitted], off[name][~on.acquitted],
+                                          err_msg=name)
+        else:  # the policy-free candidates and cv-episode judge what the loss cannot
+            np.testing.assert_array_equal(on[name], off[name], err_msg=name)
+    assert judged > 0  # without acquittal some acquitted rows were flagged
+
+
+def test_acquittal_is_an_option_of_auto_alone(tmp_path):
+    train, ref, _ = make_sets(n_train=60, n_ref=30, bad_frac=0.1, seed=2)
+    write_demoset(train, tmp_path / "train.csv")
+    write_demoset(ref, tmp_path / "ref.csv")
+    done = CliRunner().invoke(cli, ["clean", str(tmp_path / "train.csv"),
+                                    str(tmp_path / "ref.csv"), "--detector", "cv-residual",
+                                    "--no-acquit", "--out", str(tmp_path / "never.csv")])
+    assert done.exit_code == 2 and not (tmp_path / "never.csv").exists()
+    assert "acquit" in done.output and "Traceback" not in done.output

@@ -211,6 +211,13 @@ def influence_options(f):
         "row (default): each view's own (docs/detectors.md).",
     )(f)
     f = click.option(
+        "--acquit/--no-acquit",
+        default=None,
+        help="--detector auto, with camera views on the Nao layout: whether the loss candidates "
+        "keep the moments whose recorded angles fit the key joints their views saw (default: "
+        "acquit; docs/detectors.md).",
+    )(f)
+    f = click.option(
         "--placebos",
         type=click.IntRange(min=0),
         default=None,
@@ -246,6 +253,7 @@ DETECTOR_OPTIONS = {
     "gain_bound": "gain_bound",
     "view_losses": "view_losses",
     "view_misfits": "view_misfits",
+    "acquit": "acquit",
     "placebos": "placebos",
     "rounds": "rounds",
 }
@@ -518,6 +526,7 @@ def influence(
     gain_bound,
     view_losses,
     view_misfits,
+    acquit,
     placebos,
     rounds,
     seed,
@@ -769,6 +778,7 @@ def clean(
     gain_bound,
     view_losses,
     view_misfits,
+    acquit,
     placebos,
     rounds,
     seed,
@@ -952,6 +962,10 @@ def _choice_lines(d: dict) -> list[str]:
     if d.get("view_losses") == "moment":
         lines.append("  the loss candidates judged each moment's median loss over its camera "
                      "views (the action they share): a view the policy cannot read is kept")
+    if d.get("n_acquitted"):
+        lines.append(f"  {d['n_acquitted']} rows whose moment's angles fit the key joints its "
+                     "views saw were acquitted by the loss candidates (--no-acquit: judged "
+                     "by their losses alone)")
     if d.get("view_misfits") == "moment":
         lines.append("  the kinematic candidates judged each moment's median misfit over its "
                      "camera views to the action they share")

@@ -151,6 +151,7 @@ def review(
     gain_bound,
     view_losses,
     view_misfits,
+    acquit,
     placebos,
     rounds,
     seed,

@@ -244,7 +244,8 @@ class AutoOptions:
     which a first round's removal must beat removing nothing on the validation rows
     (:func:`choose_gated`; None: :func:`choose` alone, the one-standard-error rule), the
     ``view_losses`` of the loss candidates and the ``view_misfits`` of the kinematic ones
-    (:data:`VIEW_LOSSES`) and the first round's
+    (:data:`VIEW_LOSSES`), whether the loss candidates ``acquit`` the moments whose action fits
+    their views' key joints (:func:`kinematic_acquittals`), and the first round's
     ``placebos``, re-fits without random rows whose spread counts in every comparison
     (:func:`placebo_masks`, :data:`PLACEBOS`; 0, the default: none)."""
 
@@ -267,6 +268,7 @@ class AutoOptions:
     view_losses: str = "moment"
     placebos: int = 0
     view_misfits: str = "row"
+    acquit: bool = True
 
     def __post_init__(self) -> None:
         if self.outlier_rule not in OUTLIER_RULES:
@@ -378,6 +380,7 @@ class CandidateScores(dict):
     rough: np.ndarray | None = None
     misfit_squared: np.ndarray | None = None
     lag_shift: float = 0.0
+    acquitted: np.ndarray | None = None
 
 
 def contradicted_first(values: np.ndarray, contradicted: np.ndarray,
@@ -413,6 +416,22 @@ def teacher_tail(
     return tail_scale(losses, anchor.action_dim)
 
 
+def kinematic_acquittals(misfit_squared: np.ndarray, codes: np.ndarray,
+                         scale: float) -> np.ndarray:
+    """The rows whose moment's action fits the key joints its views saw: the median squared
+    kinematic misfit of the moment's views (``codes``) within the kinematic tolerance of those
+    medians (widened by ``scale``). The views' own cameras agree with the recorded
+    angles there, so a high policy loss is the policy's difficulty, not a wrong action."""
+    medians = moment_median(misfit_squared, codes)
+    _, tolerance = scores_of_misfit(medians, scale)
+    return medians <= tolerance
+
+
+def acquit(values: np.ndarray, acquitted: np.ndarray | None) -> np.ndarray:
+    """``values`` with the ``acquitted`` rows' scores raised to at least 0 (none flagged)."""
+    return values if acquitted is None else np.where(acquitted, np.maximum(values, 0.0), values)
+
+
 def candidate_scores(
     policy: TrainedPolicy,
     train: DemoSet,
@@ -437,7 +456,9 @@ def candidate_scores(
     every reference row). Where moments have camera views and ``options.view_losses`` is
     ``"moment"``, every loss candidate judges each row by its moment's median loss; with
     ``options.view_misfits`` ``"moment"`` the kinematic candidates its median squared misfit
-    (``sides`` stays with each view: a swap is one image's)."""
+    (``sides`` stays with each view: a swap is one image's). With views on the Nao layout and
+    ``options.acquit``, the loss candidates (and the loss part of every combination) flag no
+    row :func:`kinematic_acquittals` acquits."""
     held = held_out_losses(policy, train, anchor, options.crossval(), seed=seed, quiet=quiet)
     widen = validation is not None and not set(WIDENED).isdisjoint(options.candidates)
     scale = 1.0 if not widen else (
@@ -452,6 +473,18 @@ def candidate_scores(
     held_losses = held.losses if pooled is None else moment_median(held.losses, pooled)
     row_tolerance = scale * outlier_tolerance(held_losses[held.kept], k)
     row = row_tolerance - held_losses
+    acquitted = None
+    nao = applies(train)
+    teacher = [r for r in (anchor, validation) if r is not None]  # every reference row
+    if nao:
+        if misfit_squared is None:
+            misfit_squared = misfit(train.states, train.actions) ** 2
+        if kinematic_scale is None:
+            kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
+                               else 1.0)
+        if options.acquit and codes is not None:
+            acquitted = kinematic_acquittals(misfit_squared, codes, kinematic_scale)
+            row = acquit(row, acquitted)
     scores = {"cv-residual": row}
     for name, values, tolerance, typical in (
         ("residual", residual, residual_tolerance, slice(None)),
@@ -467,13 +500,7 @@ def candidate_scores(
         episode, _ = episode_scores(held_losses, train.episodes)
         scores["cv-episode"] = episode
         scores["cv-combined"] = np.minimum(row, episode)
-    if applies(train):
-        if misfit_squared is None:
-            misfit_squared = misfit(train.states, train.actions) ** 2
-        teacher = [r for r in (anchor, validation) if r is not None]  # every reference row
-        if kinematic_scale is None:
-            kinematic_scale = (teacher_scale(*teacher) if options.kinematic_rule == "teacher"
-                               else 1.0)
+    if nao:
         judged = (misfit_squared if codes is None or options.view_misfits == "row"
                   else moment_median(misfit_squared, codes))
         kinematic, tolerance = scores_of_misfit(judged, kinematic_scale)
@@ -489,6 +516,8 @@ def candidate_scores(
         # Either the angles cannot explain the key joints or the policy cannot predict them:
         # both as the share of their own tolerance, so that neither's units decide.
         scores["kinematic+cv"] = np.minimum(kinematic / tolerance, row / row_tolerance)
+    for name in ("residual", "refit-residual"):
+        scores[name] = acquit(scores[name], acquitted)
     contradicted = rough = None
     shift = 0.0
     if codes is not None:
@@ -499,7 +528,8 @@ def candidate_scores(
         # agreeing exactly have no slack (tau_v 0), and the minimum would leave Algorithm 1 no
         # positive mass, so that it removed every row beyond the residual tolerance.
         scores["views+cv"] = np.where(agreement < 0, np.minimum(agreement, row), row)
-        scores["cv-moment"] = np.minimum(row, moment_scores(held.losses, codes)[0])
+        scores["cv-moment"] = acquit(np.minimum(row, moment_scores(held.losses, codes)[0]),
+                                     acquitted)
     if has_frames(train):
         predictions = policy.predict(train.states, filtered=False)
         lag, _ = frame_lags(train, predictions)
@@ -521,7 +551,7 @@ def candidate_scores(
     chosen.tolerance_scale, chosen.rough = scale, rough
     chosen.misfit_squared, chosen.lag_shift = misfit_squared, shift
     chosen.kinematic_scale = 1.0 if kinematic_scale is None else kinematic_scale
-    chosen.sides = sides
+    chosen.sides, chosen.acquitted = sides, acquitted
     if contradicted is not None and contradicted.any() and "views" in options.candidates:
         chosen.contradicted, chosen.agreement = contradicted, scores["views"]
     return chosen
@@ -866,6 +896,12 @@ class Round:
     lottery: float = 0.0
     placebo_gains: tuple[float, ...] = ()
     placebo_sizes: tuple[int, ...] = ()
+    acquitted: np.ndarray | None = None
+
+    @property
+    def n_acquitted(self) -> int:
+        """Rows the loss candidates acquitted (:func:`kinematic_acquittals`)."""
+        return 0 if self.acquitted is None else int(self.acquitted.sum())
 
     @property
     def n_put_back(self) -> int:
@@ -977,6 +1013,7 @@ def choice_round(
                               **(reused or {}))
     labels = demos.labels(options.group_by) if options.group_by else None
     scale, rough, squared = scores.tolerance_scale, scores.rough, scores.misfit_squared
+    acquitted = scores.acquitted
     lag_shift, kinematic_scale, sides = scores.lag_shift, scores.kinematic_scale, scores.sides
     settled = scores.contradicted if labels is None else None
     if settled is not None:  # the views prove these wrong: every proposal removes them
@@ -1031,7 +1068,7 @@ def choice_round(
     name, alpha = proposals[chosen][0]
     return Round(rows, dict(scores), proposals, masks, losses, models[chosen], chosen, name,
                  alpha, settled, rough, scale, squared, stopped, lag_shift, kinematic_scale, sides,
-                 put_back, lottery, gains, sizes)
+                 put_back, lottery, gains, sizes, acquitted)
 
 
 def removed_first(values: np.ndarray, earlier: list[np.ndarray], n: int,
@@ -1164,6 +1201,7 @@ def auto(
         "placebo_sizes": list(rounds[0].placebo_sizes),
         "view_losses": options.view_losses if moments(train) is not None else None,
         "view_misfits": options.view_misfits if moments(train) is not None else None,
+        "n_acquitted": rounds[0].n_acquitted,
         "refits": sum(len(r.masks) for r in rounds),
         "placebo_refits": len(rounds[0].placebo_sizes),
         "refits_stopped_early": sum(len(r.stopped) for r in rounds),
