@@ -23,7 +23,11 @@ nothing fitted to any benchmark:
    (``view_losses="moment"``): the views share the action, and a view the policy cannot read
    has a high loss of its own that the teacher's held-out loss gains from removing (on the
    benchmark's 23-view small clean ``mocap`` set the first round removed 245 correct views
-   judging each view's own, 28 judging the moments'; benchmarks/README.md, session 18);
+   judging each view's own, 28 judging the moments'; benchmarks/README.md, session 18), and
+   on the Nao layout flagging no moment whose angles fit the key joints its views saw
+   (``acquit``, :func:`kinematic_acquittals`: a hard moment's loss is the policy's
+   difficulty; the single-view glitch set at 8 % lost 1,016 correct views without it, 275
+   with it; session 20);
    on request the policy-free ``cv-forest`` (:mod:`demoscrub.detectors.forest`), a random
    forest's own cross-validation against the same anchor part. The residual candidates'
    tolerances assume Gaussian action errors (the chi-square rule); the teacher's own
